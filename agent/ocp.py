@@ -1,0 +1,244 @@
+"""The multi-vehicle OCP (paper eq. 1) in casadi, described once and solved with parameters.
+
+One :class:`MultiVehicleOcp` covers M vehicles over the horizon N_p. It is both the local CDMPC
+problem of an agent (M = |V_i|, the agent and its neighbours, weights w_{i->j}) and the
+centralized CMPC problem (M = all vehicles, all weights 1, all pairs coupled).
+
+Decision variables, stage by stage (the order fatrop's structure detection needs)::
+
+    stage k = 0..N_p-1:  z_k (5 M), u_k (2 M), s_k (K obstacle slacks)
+    stage N_p:           z_Np (5 M)
+
+Cost (weighted l2, coupling objective omitted as in the paper's evaluation)::
+
+    sum_j w_j [ sum_{k=1}^{Np-1} l_x(z_jk, r_jk) + l_f(z_jNp, r_jNp) + sum_{k=0}^{Np-1} l_u(u_jk - u_j,k-1) ]
+    l_x = q_p |p - p_r|^2 + q_psi (psi - psi_r)^2 + q_v (v - v_r)^2,  l_f = terminal_factor * l_x
+
+Yaw is never wrapped inside the OCP; :meth:`MultiVehicleOcp.solve` shifts each reference's yaw by a
+multiple of 2 pi to start within pi of the vehicle's yaw, so the quadratic yaw cost cannot reward
+an extra loop (a 2 pi-periodic cost like 1 - cos does, and it made vehicles circle).
+
+Constraints: z_0 = measured state (through the bounds of z_0); z_{k+1} = F(z_k, u_k) (RK4 bicycle, common.model); input box;
+input rate |u_k - u_{k-1}| <= rate * dt (u_{k-1} is carried in z_k); for every coupled pair
+(j, q) and k = 1..N_p: |p_j - p_q|^2 >= (d_safe + margin)^2; for the agent's own vehicle (slot 0)
+and each obstacle slot m, k = 1..N_p-1: |p_0 - o_mk|^2 + s_mk >= (d_safe + margin)^2, s >= 0,
+penalized linearly and quadratically (soft: an obstacle is a prediction, not a promise).
+
+Build once per (M, pairs, K) and reuse: :meth:`solve` only sets parameters and the warm start.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from common.config import ControllerConfig
+from common.model import INPUT_DIM, SPEED, STATE_DIM, STEER, YAW, VehicleModel
+
+FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked
+
+
+def align_reference_yaw(references: np.ndarray, yaw0: np.ndarray) -> np.ndarray:
+    """references (M, T, 4) with each vehicle's yaw shifted by 2 pi k to start within pi of yaw0 (M,)."""
+    out = np.array(references, dtype=float)
+    shift = 2 * np.pi * np.round((yaw0 - out[:, 0, 2]) / (2 * np.pi))
+    out[:, :, 2] += shift[:, None]
+    return out
+
+
+def reference_guess(z0: np.ndarray, references: np.ndarray) -> np.ndarray:
+    """Initial guess (M, T+1, 5) that follows the references (yaw aligned), steering zero."""
+    m, t = references.shape[:2]
+    guess = np.zeros((m, t + 1, STATE_DIM))
+    guess[:, 0] = z0
+    guess[:, 1:, :3] = align_reference_yaw(references, z0[:, YAW])[:, :, :3]
+    guess[:, 1:, SPEED] = references[:, :, 3]
+    return guess
+
+
+@dataclass(frozen=True)
+class OcpResult:
+    """Solution of one OCP solve.
+
+    states: (M, N_p + 1, 5) predicted states, inputs in force included (u_k = states[:, k+1, 3:5]).
+    success: the solver reported convergence. status: the solver's return status text.
+    """
+
+    states: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solve_time_s: float
+    cost: float
+
+
+class MultiVehicleOcp:
+    """OCP over ``n_vehicles`` coupled vehicles; see the module docstring for the formulation."""
+
+    def __init__(self, model: VehicleModel, cfg: ControllerConfig, n_vehicles: int,
+                 pairs: list[tuple[int, int]] | None = None, n_obstacles: int = 0, solver: str | None = None):
+        self.model = model
+        self.cfg = cfg
+        self.m = n_vehicles
+        self.np_ = cfg.horizon_steps
+        self.k_obs = n_obstacles if n_vehicles > 0 else 0
+        self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
+        choice = solver or cfg.solver
+        if choice == "auto":
+            choice = "fatrop" if n_vehicles <= 6 else "ipopt"
+        self.solver_name = choice
+        t0 = time.perf_counter()
+        self._build()
+        self.build_time_s = time.perf_counter() - t0
+
+    # -- construction -----------------------------------------------------------------------
+    def _build(self) -> None:
+        m, n_p, k_obs, cfg = self.m, self.np_, self.k_obs, self.cfg
+        f = self.model.casadi_step(cfg.dt_s)
+        d2 = (cfg.safety_distance_m + cfg.safety_margin_m) ** 2
+        rate = self.model.input_rate_limit(cfg.dt_s)
+        u_lo, u_hi = self.model.input_lower, self.model.input_upper
+
+        p_z0 = ca.SX.sym("z0", STATE_DIM * m)
+        p_ref = ca.SX.sym("ref", 4 * m * n_p)  # [k][j][x, y, yaw, v], k = 1..Np
+        p_w = ca.SX.sym("w", m)
+        p_obs = ca.SX.sym("obs", 2 * k_obs * n_p)  # [k][m][x, y], k = 1..Np
+        params = ca.vertcat(p_z0, p_ref, p_w, p_obs)
+
+        def ref(k: int, j: int) -> ca.SX:  # k in 1..Np
+            base = ((k - 1) * m + j) * 4
+            return p_ref[base:base + 4]
+
+        def obs(k: int, o: int) -> ca.SX:
+            base = ((k - 1) * k_obs + o) * 2
+            return p_obs[base:base + 2]
+
+        def tracking(z: ca.SX, r: ca.SX) -> ca.SX:
+            return (cfg.position_weight * ((z[0] - r[0]) ** 2 + (z[1] - r[1]) ** 2)
+                    + cfg.yaw_weight * (z[2] - r[2]) ** 2
+                    + cfg.speed_weight * (z[SPEED] - r[3]) ** 2)
+
+        w, lbw, ubw = [], [], []
+        g, lbg, ubg, equality = [], [], [], []
+        cost = 0
+        zs = [ca.SX.sym(f"z{k}", STATE_DIM * m) for k in range(n_p + 1)]
+        us = [ca.SX.sym(f"u{k}", INPUT_DIM * m) for k in range(n_p)]
+        ss = [ca.SX.sym(f"s{k}", k_obs) for k in range(n_p)]
+
+        def add_g(expr: ca.SX, lo: float, hi: float, eq: bool) -> None:
+            g.append(expr)
+            lbg.append(lo)
+            ubg.append(hi)
+            equality.append(eq)
+
+        def path_constraints(k: int) -> None:
+            z = zs[k]
+            if k < n_p:
+                for j in range(m):
+                    du = us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)] - z[STATE_DIM * j + SPEED:STATE_DIM * j + STEER + 1]
+                    add_g(du[0], -rate[0], rate[0], False)
+                    add_g(du[1], -rate[1], rate[1], False)
+            if k >= 1:
+                for a, b in self.pairs:
+                    dx = z[STATE_DIM * a] - z[STATE_DIM * b]
+                    dy = z[STATE_DIM * a + 1] - z[STATE_DIM * b + 1]
+                    add_g(dx * dx + dy * dy, d2, ca.inf, False)
+                if k < n_p:
+                    for o in range(k_obs):
+                        ob = obs(k, o)
+                        add_g((z[0] - ob[0]) ** 2 + (z[1] - ob[1]) ** 2 + ss[k][o], d2, ca.inf, False)
+
+        for k in range(n_p + 1):
+            w.append(zs[k])
+            lbw += [-ca.inf] * (STATE_DIM * m)
+            ubw += [ca.inf] * (STATE_DIM * m)
+            if k < n_p:
+                w.append(us[k])
+                lbw += list(np.tile(u_lo, m))
+                ubw += list(np.tile(u_hi, m))
+                w.append(ss[k])
+                lbw += [0.0] * k_obs
+                ubw += [0.0 if k == 0 else ca.inf] * k_obs
+            if k < n_p:  # fatrop's structure detection wants each stage's gap-closing constraints first
+                z_next = ca.vertcat(*[f(zs[k][STATE_DIM * j:STATE_DIM * (j + 1)], us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)])
+                                      for j in range(m)])
+                for e in range(STATE_DIM * m):
+                    add_g(zs[k + 1][e] - z_next[e], 0.0, 0.0, True)
+            path_constraints(k)
+            # cost terms of stage k
+            for j in range(m):
+                zj = zs[k][STATE_DIM * j:STATE_DIM * (j + 1)]
+                if 1 <= k < n_p:
+                    cost += p_w[j] * tracking(zj, ref(k, j))
+                elif k == n_p:
+                    cost += p_w[j] * cfg.terminal_factor * tracking(zj, ref(k, j))
+                if k < n_p:
+                    du = us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)] - zj[SPEED:STEER + 1]
+                    cost += p_w[j] * (cfg.speed_rate_weight * du[0] ** 2 + cfg.steering_rate_weight * du[1] ** 2)
+            if k < n_p and k_obs:
+                cost += cfg.obstacle_penalty * (ca.sum1(ss[k]) + ca.sumsqr(ss[k]))
+
+        self._lbw, self._ubw = np.array(lbw, dtype=float), np.array(ubw, dtype=float)
+        self._lbg, self._ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self.n_w = int(self._lbw.size)
+        nlp = {"x": ca.vertcat(*w), "p": params, "f": cost, "g": ca.vertcat(*g)}
+        if self.solver_name == "fatrop":
+            opts = {"structure_detection": "auto", "equality": equality, "expand": True, "print_time": False,
+                    "fatrop": {"print_level": 0, "mu_init": 1e-2, "bound_push": 1e-4, "max_iter": cfg.solver_max_iter}}
+            self._solver = ca.nlpsol("local_ocp", "fatrop", nlp, opts)
+        elif self.solver_name == "ipopt":
+            opts = {"expand": True, "print_time": False,
+                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.solver_max_iter, "mu_init": 1e-2,
+                              "bound_push": 1e-4, "bound_frac": 1e-4, "tol": 1e-6, "acceptable_tol": 1e-4}}
+            self._solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
+        else:
+            raise ValueError(f"unknown solver {self.solver_name!r}")
+        # index maps to unpack the stage-ordered decision vector
+        stage = STATE_DIM * m + INPUT_DIM * m + k_obs
+        self._z_index = np.array([[k * stage + STATE_DIM * j + e for e in range(STATE_DIM)] for k in range(n_p + 1)
+                                  for j in range(m)]).reshape(n_p + 1, m, STATE_DIM)
+        self._u_index = np.array([[k * stage + STATE_DIM * m + INPUT_DIM * j + e for e in range(INPUT_DIM)]
+                                  for k in range(n_p) for j in range(m)]).reshape(n_p, m, INPUT_DIM)
+
+    # -- solving ----------------------------------------------------------------------------
+    def solve(self, z0: np.ndarray, references: np.ndarray, weights: np.ndarray,
+              obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None) -> OcpResult:
+        """Solve for M vehicles.
+
+        z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
+        weights: (M,) cost weights; obstacles: (K', N_p, 2) predicted positions of up to K
+        obstacles for k = 1..N_p (missing slots are parked far away); warm_states: (M, N_p+1, 5)
+        initial guess (inputs read from its columns 3:5), default: hold the current input.
+        """
+        m, n_p = self.m, self.np_
+        z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
+        references = align_reference_yaw(references, z0[:, YAW])
+        obs = np.full((self.k_obs, n_p, 2), FAR_AWAY_M)
+        if obstacles is not None and self.k_obs:
+            k = min(len(obstacles), self.k_obs)
+            obs[:k] = obstacles[:k]
+        p = np.concatenate([z0.ravel(), np.transpose(references, (1, 0, 2)).ravel(), np.asarray(weights, float),
+                            np.transpose(obs, (1, 0, 2)).ravel()])
+        if warm_states is None:
+            warm_states = reference_guess(z0, references)
+        x0 = np.zeros(self.n_w)
+        x0[self._z_index] = np.transpose(warm_states, (1, 0, 2))
+        x0[self._z_index[0]] = z0
+        x0[self._u_index] = np.transpose(warm_states[:, 1:, SPEED:STEER + 1], (1, 0, 2))
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        lbw[self._z_index[0]] = z0  # the initial state is fixed through its bounds
+        ubw[self._z_index[0]] = z0
+        x0 = np.clip(x0, lbw, ubw)
+        t0 = time.perf_counter()
+        sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
+        dt = time.perf_counter() - t0
+        stats = self._solver.stats()
+        xs = np.asarray(sol["x"]).ravel()
+        states = np.transpose(xs[self._z_index], (1, 0, 2)).copy()
+        states[:, 0, :] = z0
+        return OcpResult(states=states, success=bool(stats.get("success", False)),
+                         status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
+                         solve_time_s=dt, cost=float(sol["f"]))

@@ -1,0 +1,1 @@
+"""Shared core of the SCDMPC fleet: vehicle model, scenario, coupling graph, messages, codec, config."""

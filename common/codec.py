@@ -1,0 +1,114 @@
+"""The one msgpack codec: the only module that imports msgpack.
+
+Wire format: a msgpack map ``{"type": <class name>, "v": <schema>, "f": {field: value}}``; numpy
+arrays become ``{"nd": [dtype, shape, raw bytes]}``. :func:`decode` validates the type, the
+schema version, the field set and the field types, and raises :class:`CodecError` (never anything
+else) for anything malformed, truncated or unexpected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from common.errors import CodecError
+from common.messages import MESSAGE_TYPES, SCHEMA_VERSION
+
+_ALLOWED_DTYPES = {"<f8", "<f4", "<i8", "<i4", "|u1"}
+
+
+def _pack(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        arr = np.ascontiguousarray(value)
+        if arr.dtype.str not in _ALLOWED_DTYPES:
+            arr = arr.astype("<f8")
+        return {"nd": [arr.dtype.str, list(arr.shape), arr.tobytes()]}
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    return value
+
+
+def encode(message: Any) -> bytes:
+    """Serialize a message dataclass to bytes."""
+    name = type(message).__name__
+    if name not in MESSAGE_TYPES:
+        raise CodecError(f"cannot encode {name}: not a message type")
+    fields = {f.name: _pack(getattr(message, f.name)) for f in dataclasses.fields(message)}
+    return msgpack.packb({"type": name, "v": SCHEMA_VERSION, "f": fields}, use_bin_type=True)
+
+
+def _unpack_array(value: Any, where: str) -> np.ndarray:
+    if not (isinstance(value, dict) and set(value) == {"nd"} and isinstance(value["nd"], list) and len(value["nd"]) == 3):
+        raise CodecError(f"{where}: expected an encoded array")
+    dtype, shape, raw = value["nd"]
+    if dtype not in _ALLOWED_DTYPES or not isinstance(shape, list) or not isinstance(raw, bytes):
+        raise CodecError(f"{where}: bad array header")
+    if not all(isinstance(s, int) and 0 <= s < 1 << 24 for s in shape):
+        raise CodecError(f"{where}: bad array shape {shape}")
+    count = int(np.prod(shape)) if shape else 1
+    if count * np.dtype(dtype).itemsize != len(raw):
+        raise CodecError(f"{where}: array of shape {shape} needs {count * np.dtype(dtype).itemsize} bytes, got {len(raw)}")
+    arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        raise CodecError(f"{where}: array holds NaN or infinity")
+    return arr
+
+
+def _check(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if hint is np.ndarray:
+        return _unpack_array(value, where)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise CodecError(f"{where}: expected a bool")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise CodecError(f"{where}: expected an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CodecError(f"{where}: expected a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise CodecError(f"{where}: expected a string")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise CodecError(f"{where}: expected a list of integers")
+        return tuple(value)
+    raise CodecError(f"{where}: unsupported field type {hint}")
+
+
+_HINTS = {name: typing.get_type_hints(cls) for name, cls in MESSAGE_TYPES.items()}
+
+
+def decode(payload: bytes, expected: type | None = None) -> Any:
+    """Parse bytes into a message; raise CodecError if malformed or not of the expected type."""
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated exception types on bad input
+        raise CodecError(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict) or set(obj) != {"type", "v", "f"}:
+        raise CodecError("not a message envelope (expected keys type, v, f)")
+    name, version, fields = obj["type"], obj["v"], obj["f"]
+    if not isinstance(name, str) or name not in MESSAGE_TYPES:
+        raise CodecError(f"unknown message type {name!r}")
+    if version != SCHEMA_VERSION:
+        raise CodecError(f"{name}: schema version {version!r}, this build reads version {SCHEMA_VERSION}")
+    cls = MESSAGE_TYPES[name]
+    if expected is not None and cls is not expected:
+        raise CodecError(f"expected a {expected.__name__}, got a {name}")
+    hints = _HINTS[name]
+    if not isinstance(fields, dict) or set(fields) != set(hints):
+        raise CodecError(f"{name}: fields do not match the schema")
+    return cls(**{k: _check(v, hints[k], f"{name}.{k}") for k, v in fields.items()})

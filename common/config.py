@@ -1,0 +1,260 @@
+"""The one configuration loader: TOML file + command-line overrides into frozen dataclasses.
+
+Every field carries its unit, default and a one-line description in its metadata; ``scdmpc config``
+prints them (see :func:`describe`). Units are in the field names (``dt_s``, ``radius_m``).
+
+Overrides use dotted names, ``section.field=value`` (for example ``controller.horizon_steps=12``),
+and are parsed with the field's type. Unknown sections, unknown fields, wrong types and values out
+of range raise :class:`common.errors.ConfigError` with a message that says what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+
+def _f(default: Any, unit: str, doc: str, *, lo: float | None = None, hi: float | None = None,
+       choices: tuple[str, ...] | None = None) -> Any:
+    meta = {"unit": unit, "doc": doc, "lo": lo, "hi": hi, "choices": choices}
+    if isinstance(default, (list, tuple)):
+        return dataclasses.field(default=tuple(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """CPM Lab µCar (1:18) parameters, DESIGN.md §5."""
+
+    length_m: float = _f(0.22, "m", "footprint length", lo=0.01)
+    width_m: float = _f(0.107, "m", "footprint width", lo=0.01)
+    wheelbase_m: float = _f(0.15, "m", "distance front to rear axle", lo=0.01)
+    rear_axle_to_cg_m: float = _f(0.075, "m", "distance rear axle to centre of gravity (l_r)", lo=0.0)
+    max_speed_mps: float = _f(0.8, "m/s", "largest commanded speed", lo=0.01)
+    min_speed_mps: float = _f(0.0, "m/s", "smallest commanded speed (0: no reversing)", lo=-1.0)
+    max_steering_rad: float = _f(0.6, "rad", "largest steering angle magnitude", lo=0.01, hi=1.4)
+    max_acceleration_mps2: float = _f(0.64, "m/s^2", "limit of the commanded-speed rate", lo=0.01)
+    max_steering_rate_radps: float = _f(2.0, "rad/s", "limit of the steering-angle rate", lo=0.01)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """MPC problem (paper eq. 1) and SCDMPC protocol (Alg. 2 and 3) settings."""
+
+    dt_s: float = _f(0.2, "s", "sample period of the controller", lo=0.01, hi=2.0)
+    horizon_steps: int = _f(15, "steps", "prediction horizon N_p (= control horizon N_u)", lo=2, hi=100)
+    position_weight: float = _f(10.0, "1/m^2", "stage weight on squared position error", lo=0.0)
+    yaw_weight: float = _f(1.0, "1", "stage weight on squared yaw error", lo=0.0)
+    speed_weight: float = _f(1.0, "s^2/m^2", "stage weight on squared speed error", lo=0.0)
+    terminal_factor: float = _f(5.0, "1", "terminal cost = factor x stage cost", lo=0.0)
+    speed_rate_weight: float = _f(2.0, "s^2/m^2", "weight on squared change of commanded speed", lo=0.0)
+    steering_rate_weight: float = _f(0.5, "1/rad^2", "weight on squared change of steering", lo=0.0)
+    neighbour_weight: float = _f(1.0, "1", "cost weight w_{i->j} of a neighbour's terms (own: 1)", lo=0.0)
+    safety_distance_m: float = _f(0.25, "m", "minimum centre distance of two vehicles", lo=0.0)
+    safety_margin_m: float = _f(0.02, "m", "added to the safety distance inside the OCP", lo=0.0)
+    obstacle_slots: int = _f(2, "1", "non-neighbour vehicles avoided as predicted obstacles", lo=0, hi=8)
+    obstacle_penalty: float = _f(1000.0, "1/m^2", "weight of the obstacle slack (soft constraint)", lo=0.0)
+    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to 6 vehicles, else ipopt), fatrop, ipopt",
+                     choices=("auto", "fatrop", "ipopt"))
+    solver_max_iter: int = _f(200, "1", "iteration limit of the NLP solver", lo=1)
+    sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
+    max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
+    max_outer_iterations: int = _f(3, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)
+    dynamics_tolerance_m: float = _f(0.02, "m", "synchronized plan vs rollout of its inputs", lo=0.0)
+    deadline_fraction: float = _f(0.9, "1", "fraction of dt_s an agent may use in real time", lo=0.05, hi=1.0)
+
+
+@dataclass(frozen=True)
+class CouplingConfig:
+    """Coupling graph, DESIGN.md §3.6."""
+
+    radius_m: float = _f(1.5, "m", "vehicles closer than this are candidates for coupling", lo=0.0)
+    max_degree: int = _f(3, "1", "largest number of neighbours of one agent", lo=0)
+    obstacle_radius_m: float = _f(2.5, "m", "non-neighbours closer than this are avoided as obstacles", lo=0.0)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Formation scenario (DESIGN.md §5) and reference generation."""
+
+    area_m: tuple[float, float] = _f((4.0, 4.0), "m", "driving area width, height (origin lower left)")
+    reference_speed_mps: float = _f(0.5, "m/s", "speed at which the reference path is sampled", lo=0.01)
+    reference_deceleration_mps2: float = _f(0.3, "m/s^2", "reference slows to 0 at the goal with this", lo=0.01)
+    turning_radius_m: float = _f(0.5, "m", "Dubins turning radius", lo=0.05)
+    min_start_separation_m: float = _f(0.6, "m", "smallest distance between two random start positions", lo=0.0)
+    start_margin_m: float = _f(0.3, "m", "random starts keep this distance from the area border", lo=0.0)
+    start_band_top_m: float = _f(2.6, "m", "random starts lie below this y", lo=0.0)
+    path_margin_m: float = _f(0.1, "m", "generated reference paths stay this far inside the area", lo=0.0)
+    goal_y_m: float = _f(3.6, "m", "y of the formation row", lo=0.0)
+    goal_spacing_m: float = _f(0.4, "m", "largest lateral spacing of the formation", lo=0.05)
+    goal_margin_m: float = _f(0.3, "m", "formation row keeps this distance from the side borders", lo=0.0)
+    approach_m: float = _f(0.4, "m", "straight final approach of generated paths", lo=0.0)
+    goal_tolerance_m: float = _f(0.05, "m", "a vehicle is at its goal within this distance", lo=0.0)
+    goal_tolerance_rad: float = _f(0.1, "rad", "... and this yaw error", lo=0.0)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Plant and run settings."""
+
+    duration_s: float = _f(40.0, "s", "simulated time of a run (it ends earlier once in formation)", lo=0.0)
+    plant_substeps: int = _f(10, "1", "plant integration sub-steps per controller period (50 Hz at 0.2 s)", lo=1)
+    command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0)
+    stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
+    controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
+    coupling: CouplingConfig = dataclasses.field(default_factory=CouplingConfig)
+    scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
+    sim: SimConfig = dataclasses.field(default_factory=SimConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {f.name: _section_dict(getattr(self, f.name)) for f in fields(self)}
+
+
+def _section_dict(section: Any) -> dict[str, Any]:
+    out = {}
+    for f in fields(section):
+        v = getattr(section, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _coerce(section: str, f: dataclasses.Field, value: Any) -> Any:
+    where = f"{section}.{f.name}"
+    meta = f.metadata
+    typ = f.type if isinstance(f.type, str) else f.type.__name__
+    if typ == "bool":
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            value = value.lower() in ("true", "1")
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if typ == "int":
+        if isinstance(value, str):
+            try:
+                value = int(value)
+            except ValueError:
+                raise ConfigError(f"{where}: expected an integer, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    elif typ == "float":
+        if isinstance(value, str):
+            try:
+                value = float(value)
+            except ValueError:
+                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        value = float(value)
+    elif typ == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise ConfigError(f"{where}: expected one of {', '.join(meta['choices'])}, got {value!r}")
+        return value
+    elif typ.startswith("tuple"):
+        if isinstance(value, str):
+            value = [v for v in value.replace("[", "").replace("]", "").split(",") if v.strip()]
+        try:
+            value = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a list of two numbers, got {value!r}") from None
+        if len(value) != 2 or not all(math.isfinite(v) and v > 0 for v in value):
+            raise ConfigError(f"{where}: expected two positive numbers [width, height], got {list(value)}")
+        return value
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and value < lo:
+        raise ConfigError(f"{where}: expected a value >= {lo} {meta['unit']}, got {value}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{where}: expected a value <= {hi} {meta['unit']}, got {value}")
+    return value
+
+
+def build_config(data: dict[str, Any] | None = None, overrides: list[str] | None = None) -> Config:
+    """Build a validated :class:`Config` from a TOML-shaped dict plus ``section.field=value`` overrides."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in (data or {}).items()}
+    for item in overrides or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override {item!r}: expected section.field=value")
+        key, value = item.split("=", 1)
+        section, name = key.strip().split(".", 1)
+        data.setdefault(section, {})
+        if not isinstance(data[section], dict):
+            raise ConfigError(f"[{section}]: expected a table")
+        data[section][name] = value.strip()
+    sections = {f.name: f for f in fields(Config)}
+    built = {}
+    for name, value in data.items():
+        if name not in sections:
+            raise ConfigError(f"unknown config section [{name}]; expected one of {', '.join(sections)}")
+        if not isinstance(value, dict):
+            raise ConfigError(f"[{name}]: expected a table of settings")
+    for name, sf in sections.items():
+        cls = sf.default_factory  # type: ignore[misc]
+        given = data.get(name, {})
+        known = {f.name: f for f in fields(cls)}
+        for key in given:
+            if key not in known:
+                raise ConfigError(f"unknown setting {name}.{key}; expected one of {', '.join(known)}")
+        built[name] = cls(**{k: _coerce(name, known[k], v) for k, v in given.items()})
+    cfg = Config(**built)
+    _check_consistency(cfg)
+    return cfg
+
+
+def _check_consistency(cfg: Config) -> None:
+    v = cfg.vehicle
+    if v.rear_axle_to_cg_m > v.wheelbase_m:
+        raise ConfigError("vehicle.rear_axle_to_cg_m must not exceed vehicle.wheelbase_m")
+    if v.min_speed_mps >= v.max_speed_mps:
+        raise ConfigError("vehicle.min_speed_mps must be below vehicle.max_speed_mps")
+    if cfg.scenario.reference_speed_mps > v.max_speed_mps:
+        raise ConfigError("scenario.reference_speed_mps must not exceed vehicle.max_speed_mps")
+    if cfg.coupling.radius_m > cfg.coupling.obstacle_radius_m:
+        raise ConfigError("coupling.radius_m must not exceed coupling.obstacle_radius_m")
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a TOML config file (optional) and apply overrides; raise ConfigError on any problem."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {p} cannot be read: {exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {p} is not valid TOML: {exc}") from None
+    return build_config(data, overrides)
+
+
+def describe() -> str:
+    """Every setting with its default, unit and meaning, as a TOML document of comments."""
+    lines = ["# SCDMPC fleet configuration: every setting, its default and unit."]
+    for sf in fields(Config):
+        cls = sf.default_factory  # type: ignore[misc]
+        lines.append(f"\n[{sf.name}]  # {cls.__doc__.strip().splitlines()[0]}")
+        for f in fields(cls):
+            default = f.default
+            if isinstance(default, tuple):
+                text = "[" + ", ".join(repr(x) for x in default) + "]"
+            elif isinstance(default, bool):
+                text = "true" if default else "false"
+            elif isinstance(default, str):
+                text = f'"{default}"'
+            else:
+                text = repr(default)
+            lines.append(f"{f.name} = {text}  # [{f.metadata['unit']}] {f.metadata['doc']}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,90 @@
+"""One frozen dataclass per message type (DESIGN.md §4, Messages).
+
+Every message carries the schema version, the sender, the step and the protocol round it belongs
+to. Arrays are numpy arrays (float64 unless noted); :mod:`common.codec` turns them into bytes.
+Times are integer nanoseconds; ``sim_time_ns`` is simulation time, other stamps wall clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+PHASE_SYNC = 0
+PHASE_DECISION = 1
+
+
+@dataclass(frozen=True)
+class VehicleStates:
+    """Step trigger and state list from the lab: states (N, 5) [x, y, yaw, speed, steering] by vehicle id."""
+
+    sender: str
+    step: int
+    sim_time_ns: int
+    states: np.ndarray
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class PlanMessage:
+    """One protocol round of agent ``sender``: its copies of the plans of ``vehicle_ids``.
+
+    plans: (M, N_p + 1, 5) predicted states; phase: PHASE_SYNC or PHASE_DECISION; final: the
+    sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
+    agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
+    infeasibility flags the sender has seen.
+    """
+
+    sender: int
+    step: int
+    outer: int
+    round: int
+    phase: int
+    vehicle_ids: np.ndarray
+    plans: np.ndarray
+    final: bool = False
+    consistent: bool = False
+    infeasible: bool = False
+    schema: int = SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class Command:
+    """Input sequence for a vehicle: inputs (N_p, 2) [speed, steering], each held for dt_ns from start_time_ns."""
+
+    sender: int
+    step: int
+    vehicle_id: int
+    start_time_ns: int
+    dt_ns: int
+    inputs: np.ndarray
+    fallback: bool = False
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class AgentMetrics:
+    """What an agent (or the central controller, sender -1) did in one step."""
+
+    sender: int
+    step: int
+    computation_time_ns: int
+    solver_time_ns: int
+    sync_rounds: int
+    outer_iterations: int
+    solver_failures: int
+    fallback: bool
+    deadline_missed: bool
+    inconsistency_m: float
+    neighbours: tuple[int, ...] = field(default_factory=tuple)
+    status: str = "ok"
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
+MESSAGE_TYPES: dict[str, type] = {cls.__name__: cls for cls in (VehicleStates, PlanMessage, Command, AgentMetrics)}

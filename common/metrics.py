@@ -1,0 +1,129 @@
+"""Run metrics (DESIGN.md §6) and the run summary: one implementation for sim, fleet and report.
+
+:class:`RunMetrics` is fed, step by step, the ground-truth states, the sub-step states, the
+applied plans and the agents' :class:`AgentMetrics`; :meth:`RunMetrics.summary` gives the
+``summary.json`` dictionary (keys documented in docs/summary.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.config import Config
+from common.geometry import colliding_pairs, pairwise_distances
+from common.messages import AgentMetrics
+from common.model import SPEED
+from common.scenario import FleetReferences, ReferencePath, Scenario
+
+
+@dataclass
+class RunMetrics:
+    """Accumulates the per-step figures of one run."""
+
+    cfg: Config
+    scenario: Scenario
+    paths: list[ReferencePath]
+    controller: str
+    refs: FleetReferences = field(init=False)
+    steps: int = 0
+    path_dev: np.ndarray = field(init=False)
+    speed_dev: np.ndarray = field(init=False)
+    min_distance_m: float = math.inf
+    collision_steps: int = 0
+    safety_violations: int = 0
+    reached_at_s: float | None = None
+    step_compute_ms: list[float] = field(default_factory=list)
+    step_solver_ms: list[float] = field(default_factory=list)
+    inconsistency: list[float] = field(default_factory=list)
+    sync_rounds: list[int] = field(default_factory=list)
+    outer_iterations: list[int] = field(default_factory=list)
+    deadline_misses: int = 0
+    fallbacks: int = 0
+    solver_failures: int = 0
+    per_step: list[dict] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.refs = FleetReferences(self.paths, self.cfg.vehicle.max_speed_mps)
+        self.path_dev = np.zeros(self.scenario.n)
+        self.speed_dev = np.zeros(self.scenario.n)
+
+    def at_goal(self, states: np.ndarray) -> np.ndarray:
+        sc = self.cfg.scenario
+        goals = np.array(self.scenario.goals)
+        dist = np.hypot(states[:, 0] - goals[:, 0], states[:, 1] - goals[:, 1])
+        yaw_err = np.abs((states[:, 2] - goals[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+        return (dist <= sc.goal_tolerance_m) & (yaw_err <= sc.goal_tolerance_rad)
+
+    def record_step(self, step: int, t_s: float, states: np.ndarray, substates: list[np.ndarray],
+                    plans: list[np.ndarray], agent_metrics: list[AgentMetrics], step_compute_ms: float | None = None) -> None:
+        """One control step: states (N, 5) at its start, plant sub-step states after it, applied plans."""
+        self.steps += 1
+        progress = self.refs.update(states, t_s)
+        for j, path in enumerate(self.paths):
+            self.path_dev[j] += path.distance_to(states[j, :2])
+            self.speed_dev[j] += abs(states[j, SPEED] - float(path.speed_at(progress[j])))
+        vcfg = self.cfg.vehicle
+        collided = False
+        for sub in substates:
+            if len(sub) > 1:
+                d = pairwise_distances(sub[:, :2])
+                np.fill_diagonal(d, np.inf)
+                self.min_distance_m = min(self.min_distance_m, float(d.min()))
+                if float(d.min()) < math.hypot(vcfg.length_m, vcfg.width_m) and colliding_pairs(sub, vcfg.length_m, vcfg.width_m):
+                    collided = True
+        self.collision_steps += collided
+        d_safe = self.cfg.controller.safety_distance_m
+        violated = any(np.hypot(*(plans[a][1:, :2] - plans[b][1:, :2]).T).min() < d_safe - 1e-3
+                       for a in range(len(plans)) for b in range(a + 1, len(plans)))
+        self.safety_violations += violated
+        comp = max(m.computation_time_ns for m in agent_metrics) * 1e-6
+        self.step_compute_ms.append(step_compute_ms if step_compute_ms is not None else comp)
+        self.step_solver_ms.append(max(m.solver_time_ns for m in agent_metrics) * 1e-6)
+        self.inconsistency.append(max(m.inconsistency_m for m in agent_metrics))
+        self.sync_rounds.append(max(m.sync_rounds for m in agent_metrics))
+        self.outer_iterations.append(max(m.outer_iterations for m in agent_metrics))
+        self.deadline_misses += any(m.deadline_missed for m in agent_metrics)
+        self.fallbacks += sum(m.fallback for m in agent_metrics)
+        self.solver_failures += sum(m.solver_failures for m in agent_metrics)
+        self.per_step.append({"step": step, "t_s": t_s, "compute_ms": self.step_compute_ms[-1],
+                              "path_dev_m": [round(float(path.distance_to(states[j, :2])), 6) for j, path in enumerate(self.paths)],
+                              "sync_rounds": self.sync_rounds[-1], "outer": self.outer_iterations[-1],
+                              "inconsistency_m": self.inconsistency[-1]})
+
+    def check_formation(self, t_s: float, states: np.ndarray) -> bool:
+        reached = bool(self.at_goal(states).all())
+        if reached and self.reached_at_s is None:
+            self.reached_at_s = t_s
+        return reached
+
+    def summary(self, seed: int | None) -> dict:
+        comp = np.array(self.step_compute_ms) if self.step_compute_ms else np.zeros(1)
+        return {
+            "controller": self.controller,
+            "vehicles": self.scenario.n,
+            "seed": seed,
+            "steps": self.steps,
+            "sim_time_s": round(self.steps * self.cfg.controller.dt_s, 9),
+            "reached_formation": self.reached_at_s is not None,
+            "time_to_formation_s": self.reached_at_s,
+            "collisions": self.collision_steps,
+            "min_distance_m": self.min_distance_m if math.isfinite(self.min_distance_m) else None,
+            "safety_distance_m": self.cfg.controller.safety_distance_m,
+            "safety_violations": self.safety_violations,
+            "path_deviation_m": float(self.path_dev.mean()),
+            "speed_deviation_mps": float(self.speed_dev.mean()),
+            "max_computation_time_ms": float(comp.max()),
+            "p50_computation_time_ms": float(np.percentile(comp, 50)),
+            "p99_computation_time_ms": float(np.percentile(comp, 99)),
+            "max_solver_time_ms": float(max(self.step_solver_ms, default=0.0)),
+            "max_inconsistency_m": float(max(self.inconsistency, default=0.0)),
+            "sync_rounds_mean": float(np.mean(self.sync_rounds)) if self.sync_rounds else 0.0,
+            "sync_rounds_max": int(max(self.sync_rounds, default=0)),
+            "outer_iterations_max": int(max(self.outer_iterations, default=0)),
+            "deadline_misses": self.deadline_misses,
+            "fallbacks": self.fallbacks,
+            "solver_failures": self.solver_failures,
+        }

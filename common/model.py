@@ -1,0 +1,112 @@
+"""The one vehicle model, used by the controllers (casadi) and by the plant (numpy).
+
+Kinematic bicycle referenced to the centre of gravity (paper glossary; DESIGN.md §5)::
+
+    beta    = atan(l_r / L * tan(delta))
+    x'      = v cos(psi + beta)
+    y'      = v sin(psi + beta)
+    psi'    = v cos(beta) tan(delta) / L
+
+The inputs are the commanded speed ``v`` and steering angle ``delta``; the vehicle applies a
+command at once and keeps it constant over a period (zero-order hold). The model state carries the
+input in force, ``[x, y, psi, v, delta]``, so that input-rate costs and limits stay inside one stage
+of the OCP (DESIGN.md §7)::
+
+    state z = [x_m, y_m, yaw_rad, speed_mps, steering_rad]   shape (5,)
+    input u = [speed_mps, steering_rad]                       shape (2,)
+    z+ = [pose after holding u for dt, u]
+
+The same :func:`pose_rhs` expression serves numpy and casadi, so the controller's prediction and
+the plant cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from common.config import VehicleConfig
+
+STATE_DIM = 5
+INPUT_DIM = 2
+X, Y, YAW, SPEED, STEER = range(5)
+
+_NP = SimpleNamespace(sin=np.sin, cos=np.cos, tan=np.tan, atan=np.arctan)
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """Kinematic bicycle with limits; see the module docstring for the state layout."""
+
+    params: VehicleConfig
+
+    @property
+    def input_lower(self) -> np.ndarray:
+        p = self.params
+        return np.array([p.min_speed_mps, -p.max_steering_rad])
+
+    @property
+    def input_upper(self) -> np.ndarray:
+        p = self.params
+        return np.array([p.max_speed_mps, p.max_steering_rad])
+
+    def input_rate_limit(self, dt_s: float) -> np.ndarray:
+        """Largest change of [speed, steering] from one period to the next, shape (2,)."""
+        p = self.params
+        return np.array([p.max_acceleration_mps2 * dt_s, p.max_steering_rate_radps * dt_s])
+
+    def pose_rhs(self, pose: Any, u: Any, lib: Any = _NP) -> list[Any]:
+        """Time derivative of [x, y, yaw] under input u = [speed, steering]; lib: numpy or casadi."""
+        p = self.params
+        speed, steer = u[0], u[1]
+        beta = lib.atan(p.rear_axle_to_cg_m / p.wheelbase_m * lib.tan(steer))
+        return [
+            speed * lib.cos(pose[2] + beta),
+            speed * lib.sin(pose[2] + beta),
+            speed * lib.cos(beta) * lib.tan(steer) / p.wheelbase_m,
+        ]
+
+    def rk4_pose(self, pose: Any, u: Any, h: float, lib: Any = _NP, vector: Any = np.array) -> Any:
+        """One classical Runge-Kutta step of length h [s] for the pose."""
+        k1 = vector(self.pose_rhs(pose, u, lib))
+        k2 = vector(self.pose_rhs(pose + h / 2 * k1, u, lib))
+        k3 = vector(self.pose_rhs(pose + h / 2 * k2, u, lib))
+        k4 = vector(self.pose_rhs(pose + h * k3, u, lib))
+        return pose + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def step(self, z: np.ndarray, u: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
+        """Advance state z (5,) by dt_s holding input u (2,), with `substeps` RK4 steps; numpy."""
+        pose = np.asarray(z[:3], dtype=float)
+        u = np.asarray(u, dtype=float)
+        h = dt_s / substeps
+        for _ in range(substeps):
+            pose = self.rk4_pose(pose, u, h)
+        return np.concatenate([pose, u])
+
+    def rollout(self, z0: np.ndarray, inputs: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
+        """States (K+1, 5) reached from z0 (5,) under inputs (K, 2)."""
+        out = np.empty((len(inputs) + 1, STATE_DIM))
+        out[0] = z0
+        for k, u in enumerate(inputs):
+            out[k + 1] = self.step(out[k], u, dt_s, substeps)
+        return out
+
+    def casadi_step(self, dt_s: float, substeps: int = 1) -> Any:
+        """casadi Function F(z[5], u[2]) -> z+[5], the discrete model the OCPs use."""
+        import casadi as ca
+
+        z = ca.SX.sym("z", STATE_DIM)
+        u = ca.SX.sym("u", INPUT_DIM)
+        pose = z[:3]
+        h = dt_s / substeps
+        for _ in range(substeps):
+            pose = self.rk4_pose(pose, u, h, lib=ca, vector=lambda parts: ca.vertcat(*parts))
+        return ca.Function("bicycle_step", [z, u], [ca.vertcat(pose, u)], ["z", "u"], ["z_next"])
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

@@ -1,0 +1,286 @@
+"""The formation scenario (DESIGN.md §5): start poses, goals, Dubins reference paths, references.
+
+* :func:`formation` draws seeded random start poses inside the area (minimum separation, paths
+  that stay inside the area) and puts the goals side by side near the top, facing +y.
+* :func:`load_scenario` reads a scenario TOML file instead (see the README).
+* :class:`ReferencePath` is a sampled path with a speed profile (reference speed, slowing to 0 at
+  the goal); :class:`ProgressTracker` follows a vehicle's arc-length progress along its path
+  deterministically from its measured positions, so every agent derives the same reference for
+  the same vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import dubins
+from common.config import Config
+from common.errors import ConfigError
+
+Pose = tuple[float, float, float]
+
+
+class ReferencePath:
+    """A path sampled densely as [x, y, yaw, s] (K, 4) with a speed profile.
+
+    The reference speed at arc length s is ``min(v_ref, sqrt(2 a (L - s)))``: cruise at v_ref,
+    brake at a to stop exactly at the goal.
+    """
+
+    def __init__(self, points: np.ndarray, speed_mps: float, decel_mps2: float):
+        self.points = np.asarray(points, dtype=float)
+        self.s = self.points[:, 3]
+        self.length_m = float(self.s[-1])
+        self.speed_mps = speed_mps
+        self.decel_mps2 = decel_mps2
+        # continuous yaw along the path, so interpolation never crosses a 2 pi jump
+        self.yaw = np.unwrap(self.points[:, 2])
+
+    def speed_at(self, s: np.ndarray | float) -> np.ndarray:
+        rest = np.clip(self.length_m - np.asarray(s, dtype=float), 0.0, None)
+        return np.minimum(self.speed_mps, np.sqrt(2 * self.decel_mps2 * rest))
+
+    def pose_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Interpolated [x, y, yaw] (..., 3) at arc length s (clipped to [0, L])."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length_m)
+        return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1]),
+                         np.interp(s, self.s, self.yaw)], axis=-1)
+
+    def project(self, xy: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
+        """Arc length of the path point nearest to xy among points with s in [s_lo, s_hi]."""
+        i0 = int(np.searchsorted(self.s, s_lo, side="left"))
+        i1 = int(np.searchsorted(self.s, s_hi, side="right"))
+        i0 = min(max(i0, 0), len(self.s) - 1)
+        i1 = max(i1, i0 + 1)
+        seg = self.points[i0:i1, :2]
+        k = int(np.argmin(((seg - xy) ** 2).sum(axis=1)))
+        return float(self.s[i0 + k])
+
+    def distance_to(self, xy: np.ndarray) -> float:
+        """Distance [m] from xy to the nearest point of the whole path."""
+        return float(np.sqrt(((self.points[:, :2] - xy) ** 2).sum(axis=1).min()))
+
+    def trajectory(self, s0: float, steps: int, dt_s: float) -> np.ndarray:
+        """Reference [x, y, yaw, speed] (steps, 4) at times dt, 2 dt, ... from progress s0.
+
+        Progress advances along the speed profile (midpoint rule); yaw is continuous.
+        """
+        out = np.empty((steps, 4))
+        s = s0
+        for k in range(steps):
+            v_mid = self.speed_at(s + 0.5 * dt_s * self.speed_at(s))
+            s = min(s + dt_s * float(v_mid), self.length_m)
+            if self.length_m - s < 1e-3:
+                s = self.length_m
+            out[k, :3] = self.pose_at(s)
+            out[k, 3] = self.speed_at(s)
+        return out
+
+
+class ProgressTracker:
+    """Arc-length progress of one vehicle along its path, updated from measured positions.
+
+    Projection is searched in a window around the previous progress (behind by ``back_m``, ahead
+    by what the vehicle can drive since the last update), so a path that passes near itself
+    cannot make the progress jump. The result depends only on the sequence of positions: every
+    agent that sees the same states computes the same progress.
+    """
+
+    def __init__(self, path: ReferencePath, max_speed_mps: float, back_m: float = 0.1):
+        self.path = path
+        self.max_speed_mps = max_speed_mps
+        self.back_m = back_m
+        self.s: float | None = None
+        self.t_s: float | None = None
+
+    def update(self, xy: np.ndarray, t_s: float) -> float:
+        if self.s is None or self.t_s is None:
+            self.s = self.path.project(np.asarray(xy), 0.0, 0.3)
+        else:
+            ahead = self.max_speed_mps * max(t_s - self.t_s, 0.0) + 0.05
+            self.s = self.path.project(np.asarray(xy), self.s - self.back_m, self.s + ahead)
+        self.t_s = t_s
+        return self.s
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Start and goal poses of every vehicle (ids follow the list order) and the area [m]."""
+
+    area_m: tuple[float, float]
+    starts: tuple[Pose, ...]
+    goals: tuple[Pose, ...]
+    approach_m: float = 0.0
+    seed: int | None = None
+    source: str = "formation"
+
+    @property
+    def n(self) -> int:
+        return len(self.starts)
+
+    def paths(self, cfg: Config) -> list[ReferencePath]:
+        """Reference path of each vehicle: Dubins start -> (goal - approach along yaw), then straight."""
+        return [_make_path(s, g, self.approach_m, cfg) for s, g in zip(self.starts, self.goals)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"area_m": list(self.area_m), "approach_m": self.approach_m, "seed": self.seed, "source": self.source,
+                "vehicles": [{"start": list(s), "goal": list(g)} for s, g in zip(self.starts, self.goals)]}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> Scenario:
+        return Scenario(area_m=tuple(d["area_m"]), starts=tuple(tuple(v["start"]) for v in d["vehicles"]),
+                        goals=tuple(tuple(v["goal"]) for v in d["vehicles"]), approach_m=float(d.get("approach_m", 0.0)),
+                        seed=d.get("seed"), source=d.get("source", "file"))
+
+
+def _make_path(start: Pose, goal: Pose, approach_m: float, cfg: Config) -> ReferencePath:
+    sc = cfg.scenario
+    pre_goal = (goal[0] - approach_m * math.cos(goal[2]), goal[1] - approach_m * math.sin(goal[2]), goal[2])
+    pts = dubins.sample(dubins.shortest_path(start, pre_goal, sc.turning_radius_m), 0.01)
+    if approach_m > 0:
+        n = max(2, math.ceil(approach_m / 0.01) + 1)
+        t = np.linspace(0.0, approach_m, n)[1:]
+        straight = np.stack([pre_goal[0] + t * math.cos(goal[2]), pre_goal[1] + t * math.sin(goal[2]),
+                             np.full_like(t, pts[-1, 2]), pts[-1, 3] + t], axis=1)
+        pts = np.vstack([pts, straight])
+    return ReferencePath(pts, sc.reference_speed_mps, sc.reference_deceleration_mps2)
+
+
+def formation_goals(n: int, cfg: Config) -> list[Pose]:
+    """Goals side by side near the top, facing +y; more rows below if one row would be too tight."""
+    sc = cfg.scenario
+    width = sc.area_m[0] - 2 * sc.goal_margin_m
+    min_spacing = cfg.controller.safety_distance_m + cfg.controller.safety_margin_m + 0.03
+    per_row = max(1, int(width / min_spacing) + 1)
+    rows = math.ceil(n / per_row)
+    goals: list[Pose] = []
+    left = n
+    for r in range(rows):
+        m = math.ceil(left / (rows - r))
+        spacing = min(sc.goal_spacing_m, width / (m - 1)) if m > 1 else 0.0
+        x0 = sc.area_m[0] / 2 - spacing * (m - 1) / 2
+        goals += [(x0 + spacing * k, sc.goal_y_m - 0.7 * r, math.pi / 2) for k in range(m)]
+        left -= m
+    return goals
+
+
+def _inside(points: np.ndarray, area: tuple[float, float], margin: float) -> bool:
+    return bool((points[:, 0] >= margin).all() and (points[:, 0] <= area[0] - margin).all()
+                and (points[:, 1] >= margin).all() and (points[:, 1] <= area[1] - margin).all())
+
+
+def formation(n: int, seed: int, cfg: Config) -> Scenario:
+    """Seeded random formation scenario with n vehicles; raises ConfigError if it cannot be drawn."""
+    if n < 1:
+        raise ConfigError(f"--vehicles: expected at least 1 vehicle, got {n}")
+    sc = cfg.scenario
+    goals = formation_goals(n, cfg)
+    if min(g[1] for g in goals) - sc.approach_m <= sc.start_band_top_m:
+        raise ConfigError(f"{n} vehicles: the formation rows reach into the start band (y < {sc.start_band_top_m} m)")
+    rng = np.random.default_rng(seed)
+    lo = np.array([sc.start_margin_m, sc.start_margin_m])
+    hi = np.array([sc.area_m[0] - sc.start_margin_m, sc.start_band_top_m])
+    if (hi <= lo).any():
+        raise ConfigError("scenario: the start band is empty (check area_m, start_margin_m, start_band_top_m)")
+
+    def draw(existing: list[Pose]) -> Pose:
+        for _ in range(10000):
+            xy = rng.uniform(lo, hi)
+            if all(math.hypot(xy[0] - p[0], xy[1] - p[1]) >= sc.min_start_separation_m for p in existing):
+                return (float(xy[0]), float(xy[1]), float(rng.uniform(-math.pi, math.pi)))
+        raise ConfigError(f"{n} vehicles do not fit into the start band with separation {sc.min_start_separation_m} m")
+
+    starts: list[Pose] = []
+    for _ in range(n):
+        starts.append(draw(starts))
+    goal_order = sorted(range(n), key=lambda k: (goals[k][0], -goals[k][1]))
+    for _attempt in range(2000):
+        order = sorted(range(n), key=lambda k: starts[k][0])
+        assigned: list[Pose] = [goals[0]] * n
+        for vi, gi in zip(order, goal_order):
+            assigned[vi] = goals[gi]
+        bad = [k for k in range(n) if not _inside(_make_path(starts[k], assigned[k], sc.approach_m, cfg).points,
+                                                      sc.area_m, sc.path_margin_m)]
+        if not bad:
+            return Scenario(area_m=tuple(sc.area_m), starts=tuple(starts), goals=tuple(assigned),
+                            approach_m=sc.approach_m, seed=seed, source="formation")
+        k = bad[0]
+        others = starts[:k] + starts[k + 1:]
+        starts[k] = draw(others)
+    raise ConfigError(f"could not draw {n} start poses whose reference paths stay inside the area")
+
+
+def _pose(value: Any, where: str) -> Pose:
+    if not isinstance(value, list) or len(value) != 3 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise ConfigError(f"{where}: expected [x_m, y_m, yaw_rad] (three numbers), got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
+def load_scenario(path: str | Path, cfg: Config) -> Scenario:
+    """Read a scenario TOML file (``area`` optional, ``[[vehicles]]`` with ``start`` and ``goal``)."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"scenario file {p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"scenario file {p} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario file {p} is not valid TOML: {exc}") from None
+    unknown = set(data) - {"area", "vehicles"}
+    if unknown:
+        raise ConfigError(f"scenario file {p}: unknown key(s) {', '.join(sorted(unknown))}; expected area, vehicles")
+    area = data.get("area", list(cfg.scenario.area_m))
+    if (not isinstance(area, list) or len(area) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                              and math.isfinite(a) and a > 0 for a in area)):
+        raise ConfigError(f"scenario file {p}: area: expected [width_m, height_m] (two positive numbers), got {area!r}")
+    vehicles = data.get("vehicles")
+    if not isinstance(vehicles, list) or not vehicles:
+        raise ConfigError(f"scenario file {p}: expected at least one [[vehicles]] table with start and goal")
+    starts, goals = [], []
+    for k, v in enumerate(vehicles):
+        where = f"scenario file {p}: vehicles[{k}]"
+        if not isinstance(v, dict) or set(v) != {"start", "goal"}:
+            raise ConfigError(f"{where}: expected exactly the keys start and goal")
+        starts.append(_pose(v["start"], f"{where}.start"))
+        goals.append(_pose(v["goal"], f"{where}.goal"))
+    area_t = (float(area[0]), float(area[1]))
+    for k, (s, g) in enumerate(zip(starts, goals)):
+        for name, pose in (("start", s), ("goal", g)):
+            if not (0 <= pose[0] <= area_t[0] and 0 <= pose[1] <= area_t[1]):
+                raise ConfigError(f"scenario file {p}: vehicles[{k}].{name} ({pose[0]}, {pose[1]}) lies outside the "
+                                  f"area [0, {area_t[0]}] x [0, {area_t[1]}]")
+    d_safe = cfg.controller.safety_distance_m
+    for name, poses in (("start", starts), ("goal", goals)):
+        for a in range(len(poses)):
+            for b in range(a + 1, len(poses)):
+                dist = math.hypot(poses[a][0] - poses[b][0], poses[a][1] - poses[b][1])
+                if dist < d_safe:
+                    raise ConfigError(f"scenario file {p}: vehicles[{a}] and vehicles[{b}] {name} poses are {dist:.3f} m "
+                                      f"apart, closer than the safety distance {d_safe} m")
+    return Scenario(area_m=area_t, starts=tuple(starts), goals=tuple(goals), approach_m=0.0, seed=None,
+                    source=str(p))
+
+
+class FleetReferences:
+    """Progress trackers for every vehicle of a scenario; the references every controller uses."""
+
+    def __init__(self, paths: list[ReferencePath], max_speed_mps: float):
+        self.paths = paths
+        self.trackers = [ProgressTracker(p, max_speed_mps) for p in paths]
+
+    def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
+        """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
+        return np.array([tr.update(states[j, :2], t_s) for j, tr in enumerate(self.trackers)])
+
+    def trajectory(self, j: int, steps: int, dt_s: float) -> np.ndarray:
+        """Reference (steps, 4) [x, y, yaw, v] of vehicle j from its current progress."""
+        tr = self.trackers[j]
+        return tr.path.trajectory(tr.s or 0.0, steps, dt_s)

@@ -1,0 +1,74 @@
+"""The plant: every vehicle of the lab, integrated in fine sub-steps, following its latest command.
+
+A vehicle follows the input sequence of its latest valid :class:`Command` (input k holds from
+``start_time_ns + k dt_ns``), as the CPM Lab vehicle follows a timed trajectory. When no valid
+command has arrived for ``command_timeout_s`` (or the sequence ran out), it brakes to a stop at the
+acceleration limit with the steering held. Pure: time is passed in, nothing is read or written.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.messages import Command
+from common.model import SPEED, STEER, VehicleModel
+
+
+class Plant:
+    """N vehicles with states (N, 5) [x, y, yaw, speed, steering]."""
+
+    def __init__(self, model: VehicleModel, starts: np.ndarray, substep_s: float, command_timeout_s: float):
+        self.model = model
+        self.states = np.zeros((len(starts), 5))
+        self.states[:, :3] = np.asarray(starts, dtype=float)[:, :3]
+        self.substep_s = substep_s
+        self.timeout_ns = int(round(command_timeout_s * 1e9))
+        self.commands: list[Command | None] = [None] * len(starts)
+        self.received_ns = np.full(len(starts), -1, dtype=np.int64)
+        self.stopped = np.zeros(len(starts), dtype=bool)
+
+    @property
+    def n(self) -> int:
+        return len(self.states)
+
+    def apply(self, command: Command, now_ns: int) -> bool:
+        """Accept a command for its vehicle at simulation time now_ns; returns False if rejected."""
+        j = command.vehicle_id
+        if not 0 <= j < self.n or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
+            return False
+        old = self.commands[j]
+        if old is not None and command.step < old.step:
+            return False  # late command of an older step: the newer one stays
+        self.commands[j] = command
+        self.received_ns[j] = now_ns
+        return True
+
+    def _inputs(self, t_ns: int) -> np.ndarray:
+        u = np.empty((self.n, 2))
+        lo, hi = self.model.input_lower, self.model.input_upper
+        for j, cmd in enumerate(self.commands):
+            k = -1
+            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns:
+                k = int((t_ns - cmd.start_time_ns) // cmd.dt_ns)
+            if cmd is not None and 0 <= k < len(cmd.inputs):
+                u[j] = np.clip(cmd.inputs[k], lo, hi)
+                self.stopped[j] = False
+            else:  # no valid command: brake to a stop
+                v = self.states[j, SPEED]
+                dv = self.model.params.max_acceleration_mps2 * self.substep_s
+                u[j] = (max(v - dv, min(v, 0.0)), self.states[j, STEER])
+                self.stopped[j] = True
+        return u
+
+    def advance(self, t_ns: int, duration_ns: int) -> list[np.ndarray]:
+        """Integrate from t_ns over duration_ns; returns the states (N, 5) after each sub-step."""
+        h_ns = int(round(self.substep_s * 1e9))
+        out = []
+        t = t_ns
+        while t < t_ns + duration_ns:
+            u = self._inputs(t)
+            poses = self.model.rk4_pose(self.states[:, :3].T, u.T, self.substep_s).T
+            self.states = np.column_stack([poses, u])
+            t += h_ns
+            out.append(self.states.copy())
+        return out
