@@ -20,7 +20,7 @@ an extra loop (a 2 pi-periodic cost like 1 - cos does, and it made vehicles circ
 
 Constraints: z_0 = measured state (through the bounds of z_0); z_{k+1} = F(z_k, u_k) (RK4 bicycle, common.model); input box;
 input rate |u_k - u_{k-1}| <= rate * dt (u_{k-1} is carried in z_k); for every coupled pair
-(j, q) and k = 1..N_p: |p_j - p_q|^2 >= (d_safe + margin)^2; for the agent's own vehicle (slot 0)
+(j, q) and k = 1..N_p: |p_j - p_q|^2 >= (d_safe + margin)^2 (margin a parameter of each solve); for the agent's own vehicle (slot 0)
 and each obstacle slot m, k = 1..N_p-1: |p_0 - o_mk|^2 + s_mk >= (d_safe + margin)^2, s >= 0,
 penalized linearly and quadratically (soft: an obstacle is a prediction, not a promise).
 
@@ -93,12 +93,12 @@ class MultiVehicleOcp:
         t0 = time.perf_counter()
         self._build()
         self.build_time_s = time.perf_counter() - t0
+        self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
 
     # -- construction -----------------------------------------------------------------------
     def _build(self) -> None:
         m, n_p, k_obs, cfg = self.m, self.np_, self.k_obs, self.cfg
         f = self.model.casadi_step(cfg.dt_s)
-        d2 = (cfg.safety_distance_m + cfg.safety_margin_m) ** 2
         rate = self.model.input_rate_limit(cfg.dt_s)
         u_lo, u_hi = self.model.input_lower, self.model.input_upper
 
@@ -106,7 +106,8 @@ class MultiVehicleOcp:
         p_ref = ca.SX.sym("ref", 4 * m * n_p)  # [k][j][x, y, yaw, v], k = 1..Np
         p_w = ca.SX.sym("w", m)
         p_obs = ca.SX.sym("obs", 2 * k_obs * n_p)  # [k][m][x, y], k = 1..Np
-        params = ca.vertcat(p_z0, p_ref, p_w, p_obs)
+        d2 = ca.SX.sym("d_safe_sq")  # squared safety distance enforced in this solve
+        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2)
 
         def ref(k: int, j: int) -> ca.SX:  # k in 1..Np
             base = ((k - 1) * m + j) * 4
@@ -145,11 +146,11 @@ class MultiVehicleOcp:
                 for a, b in self.pairs:
                     dx = z[STATE_DIM * a] - z[STATE_DIM * b]
                     dy = z[STATE_DIM * a + 1] - z[STATE_DIM * b + 1]
-                    add_g(dx * dx + dy * dy, d2, ca.inf, False)
+                    add_g(dx * dx + dy * dy - d2, 0.0, ca.inf, False)
                 if k < n_p:
                     for o in range(k_obs):
                         ob = obs(k, o)
-                        add_g((z[0] - ob[0]) ** 2 + (z[1] - ob[1]) ** 2 + ss[k][o], d2, ca.inf, False)
+                        add_g((z[0] - ob[0]) ** 2 + (z[1] - ob[1]) ** 2 + ss[k][o] - d2, 0.0, ca.inf, False)
 
         for k in range(n_p + 1):
             w.append(zs[k])
@@ -205,13 +206,15 @@ class MultiVehicleOcp:
 
     # -- solving ----------------------------------------------------------------------------
     def solve(self, z0: np.ndarray, references: np.ndarray, weights: np.ndarray,
-              obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None) -> OcpResult:
+              obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None,
+              margin_m: float | None = None) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
         weights: (M,) cost weights; obstacles: (K', N_p, 2) predicted positions of up to K
         obstacles for k = 1..N_p (missing slots are parked far away); warm_states: (M, N_p+1, 5)
-        initial guess (inputs read from its columns 3:5), default: hold the current input.
+        initial guess (inputs read from its columns 3:5), default: along the references;
+        margin_m: added to the safety distance in this solve (default: config safety_margin_m).
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -221,7 +224,8 @@ class MultiVehicleOcp:
             k = min(len(obstacles), self.k_obs)
             obs[:k] = obstacles[:k]
         p = np.concatenate([z0.ravel(), np.transpose(references, (1, 0, 2)).ravel(), np.asarray(weights, float),
-                            np.transpose(obs, (1, 0, 2)).ravel()])
+                            np.transpose(obs, (1, 0, 2)).ravel(),
+                            [(self.cfg.safety_distance_m + (self.cfg.safety_margin_m if margin_m is None else margin_m)) ** 2]])
         if warm_states is None:
             warm_states = reference_guess(z0, references)
         x0 = np.zeros(self.n_w)
@@ -235,6 +239,8 @@ class MultiVehicleOcp:
         t0 = time.perf_counter()
         sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
         dt = time.perf_counter() - t0
+        if self.solve_times_s is not None:
+            self.solve_times_s.append(dt)
         stats = self._solver.stats()
         xs = np.asarray(sol["x"]).ravel()
         states = np.transpose(xs[self._z_index], (1, 0, 2)).copy()

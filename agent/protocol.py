@@ -23,7 +23,8 @@ One step, for agent i (DESIGN.md §3.3-3.5):
    the agent's component of the graph (known to all), so that every agent of a component takes
    the same decision;
 6. if all is well, apply the synchronized own plan; else, if outer iterations remain, solve again
-   with the synchronized plans as references and go to 3; else every agent of the component falls
+   with the synchronized plans as references and a safety margin grown by one ``safety_margin_m``
+   (averaging safe plans loses part of the margin; tightening absorbs it) and go to 3; else every agent of the component falls
    back to its previous consistent plan, shifted by one step (then braking).
 
 A deadline (real time) is checked with the ``now_ns`` given to :meth:`advance`: past it, the agent
@@ -144,9 +145,11 @@ class ScdmpcAgent:
         self.graph: CouplingGraph = coupling_graph(states[:, :2], cc.radius_m, cc.max_degree)
         self.nodes = self.graph.subgraph_nodes(self.id)  # V_i, sorted
         self.neighbours = self.graph.neighbours(self.id)
-        # safety is enforced between every two vehicles of V_i (a superset of E_i): neighbours of mine are
-        # near me, and one solver per |V_i| then serves every sub-graph shape
-        self.edges = tuple((a, b) for a in self.nodes for b in self.nodes if a < b)
+        # E_i, on which the synchronized plans are checked. The OCP enforces the safety distance between
+        # every two vehicles of V_i (a superset of E_i: my neighbours are near me, and one solver per |V_i|
+        # then serves every sub-graph shape); a pair of my neighbours that is not coupled is not checked
+        # here, because neither of the two plans it (each sees the other as an obstacle instead).
+        self.edges = self.graph.subgraph_edges(self.id)
         self.diameter = self.graph.component_diameter(self.id)
         self.weights = {j: metropolis_weights(self.graph, self.id, j) for j in self.nodes}
         self.obstacles = self._obstacles(states)
@@ -239,7 +242,10 @@ class ScdmpcAgent:
         refs = np.array([self.references[j] for j in own_first])
         w = np.array([1.0 if j == self.id else self.cfg.controller.neighbour_weight for j in own_first])
         warm = np.array([self._warm[j] for j in own_first])
-        res = ocp.solve(z0, refs, w, self.obstacles, warm)
+        # constraint tightening: averaging two safe plans can lose part of the margin, so every outer
+        # iteration adds one more margin; the synchronized plans are checked against d_safe itself
+        margin = self.cfg.controller.safety_margin_m * (1 + self.outer)
+        res = ocp.solve(z0, refs, w, self.obstacles, warm, margin_m=margin)
         self.solver_time_ns += int(res.solve_time_s * 1e9)
         if not res.success:
             self.solver_failures += 1

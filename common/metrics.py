@@ -34,6 +34,7 @@ class RunMetrics:
     min_distance_m: float = math.inf
     collision_steps: int = 0
     safety_violations: int = 0
+    uncoupled_plan_conflicts: int = 0
     reached_at_s: float | None = None
     step_compute_ms: list[float] = field(default_factory=list)
     step_solver_ms: list[float] = field(default_factory=list)
@@ -76,9 +77,13 @@ class RunMetrics:
                     collided = True
         self.collision_steps += collided
         d_safe = self.cfg.controller.safety_distance_m
-        violated = any(np.hypot(*(plans[a][1:, :2] - plans[b][1:, :2]).T).min() < d_safe - 1e-3
-                       for a in range(len(plans)) for b in range(a + 1, len(plans)))
-        self.safety_violations += violated
+        coupled = {(min(m.sender, q), max(m.sender, q)) for m in agent_metrics for q in m.neighbours}
+        if all(m.sender < 0 for m in agent_metrics):  # the central controller couples every pair
+            coupled = {(a, b) for a in range(len(plans)) for b in range(a + 1, len(plans))}
+        conflicts = {(a, b) for a in range(len(plans)) for b in range(a + 1, len(plans))
+                     if np.hypot(*(plans[a][1:, :2] - plans[b][1:, :2]).T).min() < d_safe - 1e-3}
+        self.safety_violations += bool(conflicts & coupled)
+        self.uncoupled_plan_conflicts += bool(conflicts - coupled)
         comp = max(m.computation_time_ns for m in agent_metrics) * 1e-6
         self.step_compute_ms.append(step_compute_ms if step_compute_ms is not None else comp)
         self.step_solver_ms.append(max(m.solver_time_ns for m in agent_metrics) * 1e-6)
@@ -113,6 +118,7 @@ class RunMetrics:
             "min_distance_m": self.min_distance_m if math.isfinite(self.min_distance_m) else None,
             "safety_distance_m": self.cfg.controller.safety_distance_m,
             "safety_violations": self.safety_violations,
+            "uncoupled_plan_conflicts": self.uncoupled_plan_conflicts,
             "path_deviation_m": float(self.path_dev.mean()),
             "speed_deviation_mps": float(self.speed_dev.mean()),
             "max_computation_time_ms": float(comp.max()),

@@ -1,0 +1,223 @@
+"""The ``scdmpc`` command line: one console script with subcommands.
+
+Exit statuses: 0 the run reached the formation without collision; 1 it ran but did not (the
+summary is still written); 2 bad input (unreadable or inconsistent scenario, unknown option,
+impossible parameters) with a one-line error on stderr and nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, NoReturn
+
+from common.config import Config, describe, load_config
+from common.errors import ConfigError, ScdmpcError
+from common.scenario import Scenario, formation, load_scenario
+
+EXIT_OK, EXIT_NOT_REACHED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line: ``scdmpc <cmd>: error: ...``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a duration in seconds, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite duration in seconds, got {text!r}")
+    return value
+
+
+def _int_list(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out += list(range(_positive_int(lo), _positive_int(hi) + 1))
+        elif part:
+            out.append(_positive_int(part))
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected a list like 2,4,8 or 1-5, got {text!r}")
+    return out
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options shared by ``sim`` and the fleet launcher."""
+    p.add_argument("--controller", choices=("scdmpc", "cmpc"), default="scdmpc",
+                   help="distributed SCDMPC or the centralized CMPC baseline (default: scdmpc)")
+    p.add_argument("--vehicles", type=_positive_int, default=None,
+                   help="number of vehicles of the random formation (default 4; with --scenario: must match the file)")
+    p.add_argument("--seed", type=_int, default=1, help="seed of the random start poses (default 1)")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file instead of the random formation")
+    p.add_argument("--duration", type=_seconds, default=None, help="simulated seconds (default: sim.duration_s = 40)")
+    p.add_argument("--config", type=Path, default=None, help="config TOML file (see `scdmpc config`)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one config setting, repeatable, e.g. --set controller.horizon_steps=12")
+    p.add_argument("--out", type=Path, required=True, help="output directory (created; summary.json goes here)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
+    """Validate everything a run needs before anything is written; raise ConfigError."""
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f"sim.duration_s={args.duration}")
+    cfg = load_config(args.config, overrides)
+    if args.scenario is not None:
+        scenario = load_scenario(args.scenario, cfg)
+        if args.vehicles is not None and args.vehicles != scenario.n:
+            raise ConfigError(f"--vehicles {args.vehicles} contradicts the scenario file {args.scenario}, "
+                              f"which has {scenario.n} vehicles")
+        scenario = Scenario(scenario.area_m, scenario.starts, scenario.goals, scenario.approach_m, args.seed,
+                            scenario.source)
+    else:
+        scenario = formation(args.vehicles or 4, args.seed, cfg)
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out} exists and is not a directory")
+    return cfg, scenario
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+class Progress:
+    """A one-line progress display on stderr (only on a terminal, or every 10 % otherwise)."""
+
+    def __init__(self, label: str, enabled: bool):
+        self.label, self.enabled = label, enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.monotonic()
+        self.last_decile = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        elapsed = time.monotonic() - self.t0
+        if self.tty:
+            sys.stderr.write(f"\r{self.label}: step {done}/{total}  {elapsed:5.1f} s")
+            sys.stderr.flush()
+        else:
+            decile = int(10 * done / max(total, 1))
+            if decile != self.last_decile:
+                self.last_decile = decile
+                sys.stderr.write(f"{self.label}: step {done}/{total} ({elapsed:.1f} s)\n")
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+
+
+RESULT_KEYS = ("reached_formation", "time_to_formation_s", "collisions", "min_distance_m", "path_deviation_m",
+               "speed_deviation_mps", "max_computation_time_ms", "p50_computation_time_ms", "max_inconsistency_m",
+               "sync_rounds_max", "outer_iterations_max", "fallbacks")
+
+
+def print_result(summary: dict) -> None:
+    width = max(len(k) for k in RESULT_KEYS)
+    print(f"{summary['controller']} with {summary['vehicles']} vehicles, seed {summary['seed']}, "
+          f"{summary['steps']} steps ({summary['sim_time_s']} s simulated)")
+    for k in RESULT_KEYS:
+        v = summary.get(k)
+        text = f"{v:.4g}" if isinstance(v, float) else str(v)
+        print(f"  {k:<{width}}  {text}")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from deploy.inprocess import simulate
+
+    cfg, scenario = prepare_run(args)
+    progress = Progress(f"{args.controller} x{scenario.n}", not args.quiet)
+    outcome = simulate(scenario, cfg, args.controller, progress)
+    progress.close()
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary = dict(outcome.summary)
+    write_json_atomic(args.out / "summary.json", summary)
+    write_json_atomic(args.out / "run.json", {"config": cfg.to_dict(), "scenario": scenario.to_dict(),
+                                              "steps": outcome.metrics.per_step})
+    if not args.quiet:
+        print_result(summary)
+    return EXIT_OK if summary["reached_formation"] and summary["collisions"] == 0 else EXIT_NOT_REACHED
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.check is not None:
+        load_config(args.check)
+        print(f"{args.check}: valid")
+        return EXIT_OK
+    sys.stdout.write(describe())
+    return EXIT_OK
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from deploy import bench
+
+    return bench.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(prog="scdmpc", description="SCDMPC fleet: distributed MPC of CPM Lab vehicles.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    p = sub.add_parser("sim", help="in-process closed-loop simulation of the formation scenario")
+    add_run_options(p)
+    p.set_defaults(func=cmd_sim)
+    p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
+    p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
+    p.set_defaults(func=cmd_config)
+    p = sub.add_parser("bench", help="benchmarks (solver scaling, controller scaling)")
+    from deploy import bench
+
+    bench.add_arguments(p)
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"scdmpc {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ScdmpcError as exc:
+        print(f"scdmpc {args.command}: failed: {exc}", file=sys.stderr)
+        return EXIT_NOT_REACHED
+    except KeyboardInterrupt:
+        print(f"scdmpc {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

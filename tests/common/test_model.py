@@ -1,0 +1,51 @@
+"""The bicycle model against closed-form motion, and numpy vs casadi."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.config import VehicleConfig
+from common.model import VehicleModel
+
+MODEL = VehicleModel(VehicleConfig())
+
+
+def test_straight_line_closed_form():
+    z0 = np.array([0.5, 1.0, 0.3, 0.0, 0.0])
+    z = MODEL.step(z0, np.array([0.6, 0.0]), 2.0, substeps=7)
+    assert z[:3] == pytest.approx([0.5 + 1.2 * math.cos(0.3), 1.0 + 1.2 * math.sin(0.3), 0.3], abs=1e-12)
+    assert z[3:] == pytest.approx([0.6, 0.0])
+
+
+@given(st.floats(0.05, 0.8), st.floats(-0.6, 0.6).filter(lambda d: abs(d) > 0.02), st.floats(-3.1, 3.1))
+@settings(max_examples=50, deadline=None)
+def test_constant_steering_circle_closed_form(v, delta, yaw0):
+    p = VehicleConfig()
+    beta = math.atan(p.rear_axle_to_cg_m / p.wheelbase_m * math.tan(delta))
+    omega = v * math.cos(beta) * math.tan(delta) / p.wheelbase_m
+    radius = v / omega  # signed
+    t = 1.3
+    z = MODEL.step(np.array([1.0, 2.0, yaw0, v, delta]), np.array([v, delta]), t, substeps=200)
+    a0, a1 = yaw0 + beta, yaw0 + beta + omega * t
+    expected = [1.0 + radius * (math.sin(a1) - math.sin(a0)), 2.0 - radius * (math.cos(a1) - math.cos(a0)), yaw0 + omega * t]
+    assert z[:3] == pytest.approx(expected, abs=1e-9)
+
+
+def test_casadi_step_matches_numpy_step():
+    f = MODEL.casadi_step(0.2)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        z = rng.uniform([-1, -1, -3, 0, -0.6], [1, 1, 3, 0.8, 0.6])
+        u = rng.uniform([0, -0.6], [0.8, 0.6])
+        assert np.asarray(f(z, u)).ravel() == pytest.approx(MODEL.step(z, u, 0.2), abs=1e-12)
+
+
+def test_vectorized_pose_step_matches_single():
+    poses = np.array([[0.0, 0.0, 0.1], [1.0, 2.0, -2.0]])
+    inputs = np.array([[0.5, 0.2], [0.3, -0.4]])
+    batch = MODEL.rk4_pose(poses.T, inputs.T, 0.02).T
+    for k in range(2):
+        assert batch[k] == pytest.approx(MODEL.rk4_pose(poses[k], inputs[k], 0.02))
