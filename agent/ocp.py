@@ -188,12 +188,14 @@ class MultiVehicleOcp:
         nlp = {"x": ca.vertcat(*w), "p": params, "f": cost, "g": ca.vertcat(*g)}
         if self.solver_name == "fatrop":
             opts = {"structure_detection": "auto", "equality": equality, "expand": True, "print_time": False,
-                    "fatrop": {"print_level": 0, "mu_init": 1e-2, "bound_push": 1e-4, "max_iter": cfg.solver_max_iter}}
+                    "fatrop": {"print_level": 0, "mu_init": 1e-2, "bound_push": 1e-4, "max_iter": cfg.solver_max_iter,
+                               "tol": cfg.solver_tolerance}}
             self._solver = ca.nlpsol("local_ocp", "fatrop", nlp, opts)
         elif self.solver_name == "ipopt":
             opts = {"expand": True, "print_time": False,
                     "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.solver_max_iter, "mu_init": 1e-2,
-                              "bound_push": 1e-4, "bound_frac": 1e-4, "tol": 1e-6, "acceptable_tol": 1e-4}}
+                              "bound_push": 1e-4, "bound_frac": 1e-4, "tol": cfg.solver_tolerance,
+                              "acceptable_tol": 1e-4}}
             self._solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
         else:
             raise ValueError(f"unknown solver {self.solver_name!r}")

@@ -62,7 +62,9 @@ class ControllerConfig:
     obstacle_penalty: float = _f(1000.0, "1/m^2", "weight of the obstacle slack (soft constraint)", lo=0.0)
     solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to 6 vehicles, else ipopt), fatrop, ipopt",
                      choices=("auto", "fatrop", "ipopt"))
-    solver_max_iter: int = _f(200, "1", "iteration limit of the NLP solver", lo=1)
+    solver_max_iter: int = _f(100, "1", "iteration limit of the NLP solver", lo=1)
+    solver_tolerance: float = _f(1e-5, "1", "KKT tolerance of the NLP solver (fatrop's 1e-8 default stalls near the optimum)",
+                                 lo=1e-12)
     sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(3, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)

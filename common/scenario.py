@@ -165,7 +165,7 @@ def formation_goals(n: int, cfg: Config) -> list[Pose]:
         m = math.ceil(left / (rows - r))
         spacing = min(sc.goal_spacing_m, width / (m - 1)) if m > 1 else 0.0
         x0 = sc.area_m[0] / 2 - spacing * (m - 1) / 2
-        goals += [(x0 + spacing * k, sc.goal_y_m - 0.7 * r, math.pi / 2) for k in range(m)]
+        goals += [(x0 + spacing * k, sc.goal_y_m - 0.5 * r, math.pi / 2) for k in range(m)]
         left -= m
     return goals
 

@@ -1,0 +1,62 @@
+"""Closed-loop behaviour: head-on encounter, CMPC vs SCDMPC agreement, a small formation run."""
+
+import numpy as np
+import pytest
+
+from common.config import build_config
+from common.scenario import Scenario, formation
+from deploy.inprocess import simulate
+
+
+def _head_on(cfg):
+    # two vehicles driving at each other on (almost) the same line: a 2 cm offset breaks the symmetry
+    return Scenario(area_m=(4.0, 4.0), starts=((0.6, 2.0, 0.0), (3.4, 2.02, np.pi)),
+                    goals=((3.4, 2.0, 0.0), (0.6, 2.02, np.pi)), approach_m=0.0, seed=0, source="head-on")
+
+
+@pytest.mark.parametrize("controller", ["scdmpc", "cmpc"])
+def test_head_on_both_vehicles_yield(controller):
+    cfg = build_config({}, ["sim.duration_s=20"])
+    out = simulate(_head_on(cfg), cfg, controller)
+    s = out.summary
+    assert s["reached_formation"] and s["collisions"] == 0
+    assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
+    lateral = out.trajectory[:, :, 1] - np.array([2.0, 2.02])  # (steps, 2) offsets from the own line
+    dev0, dev1 = lateral[:, 0], lateral[:, 1]
+    assert np.abs(dev0).max() > 0.05 and np.abs(dev1).max() > 0.05, "both must yield, not only one"
+    # they pass each other on opposite sides of the line
+    k = int(np.argmin(np.abs(out.trajectory[:, 0, 0] - out.trajectory[:, 1, 0])))
+    assert np.sign(dev0[k]) != np.sign(dev1[k])
+
+
+def test_scdmpc_equals_cmpc_when_fully_coupled_with_uniform_weights():
+    cfg = build_config({}, ["coupling.radius_m=100", "coupling.obstacle_radius_m=100", "coupling.max_degree=2",
+                            "controller.neighbour_weight=1.0"])
+    sc = formation(3, 2, cfg)
+    a = simulate(sc, cfg, "scdmpc")
+    b = simulate(sc, cfg, "cmpc")
+    assert a.summary["reached_formation"] and b.summary["reached_formation"]
+    steps = min(len(a.trajectory), len(b.trajectory))
+    gap = np.hypot(*(a.trajectory[:steps, :, :2] - b.trajectory[:steps, :, :2]).transpose(2, 0, 1))
+    assert gap.max() < 0.01
+    assert a.summary["path_deviation_m"] == pytest.approx(b.summary["path_deviation_m"], rel=0.01)
+    assert a.summary["outer_iterations_max"] == 1 and a.summary["fallbacks"] == 0
+
+
+@pytest.mark.parametrize("controller", ["scdmpc", "cmpc"])
+def test_four_vehicle_formation(controller):
+    cfg = build_config({}, [])
+    s = simulate(formation(4, 1, cfg), cfg, controller).summary
+    assert s["reached_formation"] and s["collisions"] == 0
+    assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
+    assert s["max_inconsistency_m"] <= 1e-3
+    assert s["safety_violations"] == 0
+
+
+def test_deterministic_for_a_seed():
+    cfg = build_config({}, ["sim.duration_s=3"])
+    timing = {"max_computation_time_ms", "p50_computation_time_ms", "p99_computation_time_ms", "max_solver_time_ms"}
+    a = simulate(formation(3, 7, cfg), cfg, "scdmpc")
+    b = simulate(formation(3, 7, cfg), cfg, "scdmpc")
+    assert np.array_equal(a.trajectory, b.trajectory)
+    assert {k: v for k, v in a.summary.items() if k not in timing} == {k: v for k, v in b.summary.items() if k not in timing}

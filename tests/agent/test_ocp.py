@@ -1,0 +1,58 @@
+"""The OCP on hand-built cases: straight tracking, limits, and a crossing with the safety distance."""
+
+import numpy as np
+import pytest
+
+from agent.ocp import MultiVehicleOcp, align_reference_yaw
+from common.config import Config
+from common.model import VehicleModel
+
+CFG = Config()
+MODEL = VehicleModel(CFG.vehicle)
+
+
+def _line_ref(x0, y0, yaw, v, steps=15, dt=0.2):
+    t = dt * np.arange(1, steps + 1)
+    return np.column_stack([x0 + v * t * np.cos(yaw), y0 + v * t * np.sin(yaw), np.full(steps, yaw), np.full(steps, v)])
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_single_vehicle_tracks_a_straight_reference_within_limits(solver):
+    ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0, solver=solver)
+    z0 = np.array([[0.5, 0.5, 0.0, 0.5, 0.0]])
+    res = ocp.solve(z0, _line_ref(0.5, 0.5, 0.0, 0.5)[None], np.ones(1))
+    assert res.success
+    plan = res.states[0]
+    assert plan[-1, 0] == pytest.approx(0.5 + 0.5 * 3.0, abs=0.02)
+    assert np.abs(plan[:, 1] - 0.5).max() < 1e-3
+    # dynamics: the plan is a rollout of its own inputs
+    assert MODEL.rollout(plan[0], plan[1:, 3:5], 0.2) == pytest.approx(plan, abs=1e-6)
+
+
+def test_acceleration_limit_binds_from_standstill():
+    ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0)
+    z0 = np.array([[0.5, 0.5, 0.0, 0.0, 0.0]])
+    res = ocp.solve(z0, _line_ref(0.5, 0.5, 0.0, 0.8)[None], np.ones(1))
+    speeds = res.states[0, :, 3]
+    assert np.diff(speeds).max() <= CFG.vehicle.max_acceleration_mps2 * 0.2 + 1e-6
+    assert speeds.max() <= CFG.vehicle.max_speed_mps + 1e-6
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_crossing_vehicles_keep_the_safety_distance(solver):
+    # both references reach (2, 2) at about the same time (5 cm apart: an exactly symmetric
+    # crossing is a saddle point on which fatrop stalls; ipopt solves it, see DESIGN notes)
+    ocp = MultiVehicleOcp(MODEL, CFG.controller, 2, None, 0, solver=solver)
+    z0 = np.array([[1.05, 2.0, 0.0, 0.5, 0.0], [2.0, 1.0, np.pi / 2, 0.5, 0.0]])
+    refs = np.array([_line_ref(1.05, 2.0, 0.0, 0.5), _line_ref(2.0, 1.0, np.pi / 2, 0.5)])
+    res = ocp.solve(z0, refs, np.ones(2))
+    assert res.success
+    d = np.hypot(*(res.states[0, 1:, :2] - res.states[1, 1:, :2]).T)
+    assert d.min() >= CFG.controller.safety_distance_m + CFG.controller.safety_margin_m - 1e-4
+
+
+def test_reference_yaw_is_aligned_to_the_vehicle_not_wrapped():
+    refs = np.zeros((1, 3, 4))
+    refs[0, :, 2] = [3.0, 3.1, 3.2]
+    out = align_reference_yaw(refs, np.array([-3.1]))
+    assert out[0, :, 2] == pytest.approx(np.array([3.0, 3.1, 3.2]) - 2 * np.pi)

@@ -1,0 +1,91 @@
+"""The scdmpc sim CLI contract: summary keys, exit statuses, one-line errors, nothing half-written."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from deploy.cli import main
+
+SUMMARY_KEYS = {"controller", "vehicles", "seed", "steps", "sim_time_s", "reached_formation", "time_to_formation_s",
+                "collisions", "min_distance_m", "safety_violations", "path_deviation_m", "speed_deviation_mps",
+                "max_computation_time_ms", "p50_computation_time_ms", "p99_computation_time_ms", "max_inconsistency_m",
+                "sync_rounds_mean", "sync_rounds_max", "outer_iterations_max", "deadline_misses", "fallbacks"}
+
+
+def test_console_script_runs_a_small_fleet(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "sim", "--controller", "scdmpc", "--vehicles", "2",
+                           "--seed", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["reached_formation"] and summary["vehicles"] == 2 and summary["controller"] == "scdmpc"
+    assert "reached_formation" in proc.stdout
+
+
+def test_not_reached_exits_1_and_still_writes_the_summary(tmp_path):
+    code = main(["sim", "--controller", "cmpc", "--vehicles", "2", "--duration", "1", "--out", str(tmp_path / "r"),
+                 "--quiet"])
+    assert code == 1
+    assert not json.loads((tmp_path / "r" / "summary.json").read_text())["reached_formation"]
+
+
+SCENARIOS = {
+    "bad_toml": "[[vehicles]\nstart = [",
+    "no_vehicles": "area = [4.0, 4.0]\n",
+    "short_pose": "[[vehicles]]\nstart = [0.5, 0.5]\ngoal = [1.0, 3.5, 1.57]\n",
+    "outside": "[[vehicles]]\nstart = [5.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.57]\n",
+    "overlap": ("[[vehicles]]\nstart = [1.0, 1.0, 0.0]\ngoal = [1.0, 3.5, 1.57]\n"
+                "[[vehicles]]\nstart = [1.1, 1.0, 0.0]\ngoal = [2.0, 3.5, 1.57]\n"),
+    "extra_key": "speed = 3\n[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.57]\n",
+    "bad_area": "area = [4.0, -1.0]\n[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.57]\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_bad_scenario_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, name):
+    f = tmp_path / "s.toml"
+    f.write_text(SCENARIOS[name])
+    out = tmp_path / "out"
+    assert main(["sim", "--scenario", str(f), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", "--vehicles", "0"],
+    ["sim", "--vehicles", "two"],
+    ["sim", "--controller", "pid"],
+    ["sim", "--duration", "-3"],
+    ["sim", "--frobnicate"],
+    ["sim", "--scenario", "/nonexistent/s.toml"],
+    ["sim", "--set", "controller.horizon_steps=1"],
+    ["sim", "--set", "nosuch.key=1"],
+    ["sim", "--config", "/nonexistent/c.toml"],
+    ["sim", "--vehicles", "40"],
+])
+def test_bad_options_exit_2_with_one_line(tmp_path, capsys, argv):
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err, err
+    assert not out.exists()
+
+
+def test_scenario_file_and_vehicle_count_must_agree(tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text("[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.5708]\n")
+    assert main(["sim", "--scenario", str(f), "--vehicles", "3", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "contradicts" in capsys.readouterr().err
+
+
+def test_scenario_file_run(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text("area = [4.0, 4.0]\n[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.5708]\n"
+                 "[[vehicles]]\nstart = [3.0, 0.5, 3.1416]\ngoal = [2.0, 3.5, 1.5708]\n")
+    assert main(["sim", "--scenario", str(f), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["vehicles"] == 2 and summary["collisions"] == 0

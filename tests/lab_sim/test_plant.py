@@ -1,0 +1,40 @@
+"""The plant follows timed input sequences and stops a vehicle whose commands stop."""
+
+import numpy as np
+import pytest
+
+from common.config import VehicleConfig
+from common.messages import Command
+from common.model import VehicleModel
+from lab_sim.plant import Plant
+
+MODEL = VehicleModel(VehicleConfig())
+DT = 200_000_000
+
+
+def _plant(n=1):
+    return Plant(MODEL, np.array([[0.0, 0.0, 0.0]] * n), 0.02, 1.0)
+
+
+def test_follows_the_input_sequence_in_time():
+    plant = _plant()
+    inputs = np.array([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
+    plant.apply(Command(sender=0, step=0, vehicle_id=0, start_time_ns=0, dt_ns=DT, inputs=inputs), 0)
+    plant.advance(0, 3 * DT)
+    assert plant.states[0, 0] == pytest.approx(0.2 * (0.1 + 0.2 + 0.3), abs=1e-9)
+
+
+def test_stops_after_the_command_timeout_and_rejects_older_steps():
+    plant = _plant()
+    plant.apply(Command(sender=0, step=5, vehicle_id=0, start_time_ns=0, dt_ns=DT, inputs=np.tile([0.5, 0.0], (15, 1))), 0)
+    assert not plant.apply(Command(sender=0, step=4, vehicle_id=0, start_time_ns=0, dt_ns=DT,
+                                   inputs=np.zeros((15, 2))), 0)
+    plant.advance(0, 1_000_000_000)
+    assert plant.states[0, 3] == pytest.approx(0.5)
+    plant.advance(1_000_000_000, 2_000_000_000)  # no new command: brake at the acceleration limit
+    assert plant.states[0, 3] == 0.0 and plant.stopped[0]
+
+
+def test_invalid_vehicle_is_rejected():
+    assert not _plant().apply(Command(sender=0, step=0, vehicle_id=3, start_time_ns=0, dt_ns=DT,
+                                      inputs=np.zeros((2, 2))), 0)
