@@ -24,12 +24,14 @@ CENTRAL_ID = -1
 class CentralController:
     """The CMPC controller for all vehicles of a scenario."""
 
-    def __init__(self, paths: list[ReferencePath], cfg: Config):
+    def __init__(self, paths: list[ReferencePath], cfg: Config, solve_log: dict[int, list[float]] | None = None):
         self.cfg = cfg
         self.n = len(paths)
         self.model = VehicleModel(cfg.vehicle)
         self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
         self.ocp = MultiVehicleOcp(self.model, cfg.controller, self.n, None, 0)
+        if solve_log is not None:
+            self.ocp.solve_times_s = solve_log.setdefault(self.n, [])
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
         self._prev: np.ndarray | None = None  # (N, N_p + 1, 5) last applied plans
 

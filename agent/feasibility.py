@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import ControllerConfig
+from common.geometry import min_distance_between_samples
 from common.model import SPEED, STEER, VehicleModel
 
 
@@ -32,20 +33,26 @@ class Feasibility:
 
 def check_plans(plans: dict[int, np.ndarray], edges: list[tuple[int, int]], model: VehicleModel,
                 cfg: ControllerConfig, tol: float = 1e-6) -> Feasibility:
-    """Check plans {vehicle: (N_p + 1, 5)} against the limits, the model, and d_safe on ``edges``."""
-    d_min = np.inf
-    for a, b in edges:
-        d = np.hypot(*(plans[a][1:, :2] - plans[b][1:, :2]).T).min()
-        d_min = min(d_min, float(d))
-    dyn, bnd, rte = 0.0, 0.0, 0.0
+    """Check plans {vehicle: (N_p + 1, 5)} against the limits, the model, and d_safe on ``edges``.
+
+    The safety distance is checked on the *rollouts* of the plans' inputs from their initial
+    states, which is what the vehicles will do when they follow their commands (an averaged plan's
+    positions are not exactly that), and between the samples as well as at them; the dynamics
+    check bounds the gap between plan and rollout.
+    """
     lo, hi = model.input_lower, model.input_upper
     rate = model.input_rate_limit(cfg.dt_s)
-    for plan in plans.values():
+    rolled: dict[int, np.ndarray] = {}
+    dyn, bnd, rte = 0.0, 0.0, 0.0
+    for j, plan in plans.items():
         inputs = plan[1:, SPEED:STEER + 1]
-        rolled = model.rollout(plan[0], inputs, cfg.dt_s)
-        dyn = max(dyn, float(np.hypot(*(rolled[:, :2] - plan[:, :2]).T).max()))
+        rolled[j] = model.rollout(plan[0], inputs, cfg.dt_s)
+        dyn = max(dyn, float(np.hypot(*(rolled[j][:, :2] - plan[:, :2]).T).max()))
         bnd = max(bnd, float(np.max(np.maximum(inputs - hi, lo - inputs))))
         rte = max(rte, float(np.max(np.abs(np.diff(plan[:, SPEED:STEER + 1], axis=0)) - rate)))
+    d_min = np.inf
+    for a, b in edges:  # from the current positions on: between the samples too
+        d_min = min(d_min, min_distance_between_samples(rolled[a][:, :2], rolled[b][:, :2]))
     safe = d_min >= cfg.safety_distance_m - tol
     ok = safe and dyn <= cfg.dynamics_tolerance_m and bnd <= tol and rte <= tol
     return Feasibility(ok=ok, min_distance_m=d_min - cfg.safety_distance_m if np.isfinite(d_min) else np.inf,

@@ -24,8 +24,9 @@ One step, for agent i (DESIGN.md §3.3-3.5):
    the same decision;
 6. if all is well, apply the synchronized own plan; else, if outer iterations remain, solve again
    with the synchronized plans as references and a safety margin grown by one ``safety_margin_m``
-   (averaging safe plans loses part of the margin; tightening absorbs it) and go to 3; else every agent of the component falls
-   back to its previous consistent plan, shifted by one step (then braking).
+   (averaging safe plans loses part of the margin; tightening absorbs it) and go to 3; else every
+   agent of the component falls back to braking at the acceleration limit, steering held (the
+   previous plans were coordinated with the previous neighbours only).
 
 A deadline (real time) is checked with the ``now_ns`` given to :meth:`advance`: past it, the agent
 stops waiting and falls back. Missing messages are therefore never fatal.
@@ -61,13 +62,17 @@ class StepResult:
 class SolverBank:
     """One OCP per number of vehicles (all pairs among them coupled), built once and reused."""
 
-    def __init__(self, model: VehicleModel, cfg: Config):
+    def __init__(self, model: VehicleModel, cfg: Config, solve_log: dict[int, list[float]] | None = None):
         self.model, self.cfg = model, cfg
+        self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
         self._ocps: dict[int, MultiVehicleOcp] = {}
 
     def get(self, m: int) -> MultiVehicleOcp:
         if m not in self._ocps:
-            self._ocps[m] = MultiVehicleOcp(self.model, self.cfg.controller, m, None, self.cfg.controller.obstacle_slots)
+            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, self.cfg.controller.obstacle_slots)
+            if self.solve_log is not None:
+                ocp.solve_times_s = self.solve_log.setdefault(m, [])
+            self._ocps[m] = ocp
         return self._ocps[m]
 
     def prebuild(self, max_vehicles: int) -> float:
@@ -125,7 +130,6 @@ class ScdmpcAgent:
         self.n_p = cfg.controller.horizon_steps
         self.dt_s = cfg.controller.dt_s
         self._prev_copies: dict[int, np.ndarray] = {}
-        self._prev_plan: np.ndarray | None = None
         self.result: StepResult | None = None
         self._inbox: dict[tuple[int, int, int], dict[int, PlanMessage]] = {}
         self.step = -1
@@ -366,14 +370,12 @@ class ScdmpcAgent:
             self._prev_copies = {j: c.copy() for j, c in self.copies.items()}
             fallback = False
         else:
-            if self._prev_plan is not None:
-                plan = shifted_plan(self._prev_plan, self.model, self.dt_s)
-                plan[0] = self.states[self.id]
-            else:
-                plan = braking_plan(self.states[self.id], self.model, self.n_p, self.dt_s)
+            # Every agent of the component falls back together. The previous plans were coordinated
+            # only with the previous neighbours, and the graph may have changed since (measured: shifted
+            # previous plans of newly coupled pairs came within 0.14 m), so the fallback brakes.
+            plan = braking_plan(self.states[self.id], self.model, self.n_p, self.dt_s)
             self._prev_copies = {}
             fallback = True
-        self._prev_plan = plan
         inconsistency = self._inconsistency() if apply and self.neighbours else 0.0
         dt_ns = int(round(self.dt_s * 1e9))
         command = Command(sender=self.id, step=self.step, vehicle_id=self.id, start_time_ns=self.sim_time_ns,

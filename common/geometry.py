@@ -48,3 +48,17 @@ def colliding_pairs(poses: np.ndarray, length_m: float, width_m: float) -> list[
                 if rectangles_overlap(a, b):
                     pairs.append((i, j))
     return pairs
+
+
+def min_distance_between_samples(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance of two points moving linearly between matching samples a (T, 2), b (T, 2).
+
+    Catches the corner cutting that sample-wise checks miss: two vehicles crossing at 1 m/s
+    relative speed can be 0.25 m apart at two samples 0.2 s apart and 0.23 m apart in between.
+    """
+    r0 = a[:-1] - b[:-1]
+    dr = (a[1:] - b[1:]) - r0
+    denom = (dr * dr).sum(axis=1)
+    t = np.where(denom > 1e-15, np.clip(-(r0 * dr).sum(axis=1) / np.where(denom > 1e-15, denom, 1.0), 0.0, 1.0), 0.0)
+    closest = r0 + t[:, None] * dr
+    return float(np.sqrt((closest * closest).sum(axis=1)).min())

@@ -55,69 +55,33 @@ def _stats(times_s: list[float]) -> dict:
             "max_ms": float(ms.max())}
 
 
-def bench_ocp(args: argparse.Namespace) -> list[dict]:
-    from agent.protocol import SolverBank
+def _solve_rows(args: argparse.Namespace, counts: list[int], controller: str, full_coupling: bool) -> list[dict]:
     from deploy import inprocess
 
     rows = []
-    for m in args.vehicles or [2, 3, 4, 5, 6]:
-        overrides = [*args.overrides, "coupling.radius_m=100", "coupling.obstacle_radius_m=100",
-                     f"coupling.max_degree={m - 1}"]
+    for n in counts:
+        overrides = list(args.overrides)
+        if full_coupling:  # every agent coupled to every other: each local OCP has n vehicles
+            overrides += ["coupling.radius_m=100", "coupling.obstacle_radius_m=100", f"coupling.max_degree={n - 1}"]
         if args.duration:
             overrides.append(f"sim.duration_s={args.duration}")
         cfg = load_config(args.config, overrides)
-        times: list[float] = []
+        log: dict[int, list[float]] = {}
         failures = 0
-        original = SolverBank.get
-
-        def recording_get(self, k, _orig=original):  # record every solve of every agent
-            ocp = _orig(self, k)
-            if ocp.solve_times_s is None:
-                ocp.solve_times_s = times
-            return ocp
-
-        SolverBank.get = recording_get  # type: ignore[method-assign]
-        try:
-            for seed in args.seeds:
-                out = inprocess.simulate(formation(m, seed, cfg), cfg, "scdmpc")
-                failures += out.summary["solver_failures"]
-        finally:
-            SolverBank.get = original  # type: ignore[method-assign]
-        choice = cfg.controller.solver if cfg.controller.solver != "auto" else ("fatrop" if m <= 6 else "ipopt")
-        rows.append({"vehicles": m, "solver": choice, **_stats(times), "not_converged": failures})
-        print(f"local OCP, {m} vehicles: {rows[-1]}", file=sys.stderr)
+        for seed in args.seeds:
+            failures += inprocess.simulate(formation(n, seed, cfg), cfg, controller, solve_log=log).summary["solver_failures"]
+        choice = cfg.controller.solver if cfg.controller.solver != "auto" else ("fatrop" if n <= 6 else "ipopt")
+        rows.append({"vehicles": n, "solver": choice, **_stats(log.get(n, [])), "not_converged": failures})
+        print(f"{controller}, OCP with {n} vehicles: {rows[-1]}", file=sys.stderr)
     return rows
+
+
+def bench_ocp(args: argparse.Namespace) -> list[dict]:
+    return _solve_rows(args, args.vehicles or [2, 3, 4, 5, 6], "scdmpc", full_coupling=True)
 
 
 def bench_cmpc(args: argparse.Namespace) -> list[dict]:
-    from agent.cmpc import CentralController
-    from deploy import inprocess
-
-    rows = []
-    for n in args.vehicles or [2, 4, 8, 12, 16]:
-        overrides = list(args.overrides)
-        if args.duration:
-            overrides.append(f"sim.duration_s={args.duration}")
-        cfg = load_config(args.config, overrides)
-        times: list[float] = []
-        failures = 0
-        original = CentralController.__init__
-
-        def recording_init(self, *a, _orig=original, **kw):
-            _orig(self, *a, **kw)
-            self.ocp.solve_times_s = times
-
-        CentralController.__init__ = recording_init  # type: ignore[method-assign]
-        try:
-            for seed in args.seeds:
-                out = inprocess.simulate(formation(n, seed, cfg), cfg, "cmpc")
-                failures += out.summary["solver_failures"]
-        finally:
-            CentralController.__init__ = original  # type: ignore[method-assign]
-        choice = cfg.controller.solver if cfg.controller.solver != "auto" else ("fatrop" if n <= 6 else "ipopt")
-        rows.append({"vehicles": n, "solver": choice, **_stats(times), "not_converged": failures})
-        print(f"CMPC, {n} vehicles: {rows[-1]}", file=sys.stderr)
-    return rows
+    return _solve_rows(args, args.vehicles or [2, 4, 8, 12, 16], "cmpc", full_coupling=False)
 
 
 def bench_scaling(args: argparse.Namespace) -> list[dict]:

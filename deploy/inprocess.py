@@ -76,9 +76,13 @@ class InProcessBus:
         return [a.result for a in self.agents], [c * 1e-6 for c in clock]  # type: ignore[misc]
 
 
-def simulate(scenario: Scenario, cfg: Config, controller: str,
-             progress: Callable[[int, int], None] | None = None) -> SimOutcome:
-    """Closed-loop run of ``controller`` ("scdmpc" or "cmpc") on ``scenario``; see module docstring."""
+def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
+             solve_log: dict[int, list[float]] | None = None) -> SimOutcome:
+    """Closed-loop run of ``controller`` ("scdmpc" or "cmpc") on ``scenario``; see module docstring.
+
+    progress(done_steps, total_steps) is called after every step; solve_log, if given, collects
+    every OCP solve time [s] by number of vehicles in the OCP.
+    """
     paths = scenario.paths(cfg)
     model = VehicleModel(cfg.vehicle)
     dt_s = cfg.controller.dt_s
@@ -87,12 +91,12 @@ def simulate(scenario: Scenario, cfg: Config, controller: str,
     metrics = RunMetrics(cfg, scenario, paths, controller)
     n_steps = int(round(cfg.sim.duration_s / dt_s))
     if controller == "scdmpc":
-        bank = SolverBank(model, cfg)  # agents share built solvers: same problems, built once per process
+        bank = SolverBank(model, cfg, solve_log)  # agents share built solvers: same problems, built once per process
         bank.prebuild(min(scenario.n, cfg.coupling.max_degree + 1))
         agents = [ScdmpcAgent(i, paths, cfg, bank) for i in range(scenario.n)]
         bus = InProcessBus(agents)
     elif controller == "cmpc":
-        central = CentralController(paths, cfg)
+        central = CentralController(paths, cfg, solve_log)
     else:
         raise ValueError(f"unknown controller {controller!r}")
     trajectory = [plant.states.copy()]

@@ -71,7 +71,7 @@ class _FakeOcp:
     def __init__(self, model, rng):
         self.model, self.rng = model, rng
 
-    def solve(self, z0, references, weights, obstacles=None, warm_states=None):
+    def solve(self, z0, references, weights, obstacles=None, warm_states=None, **_):
         m, n_p = references.shape[:2]
         plans = np.empty((m, n_p + 1, 5))
         for k in range(m):

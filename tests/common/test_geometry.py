@@ -1,0 +1,43 @@
+"""Footprints, overlap test and the between-samples distance."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.geometry import colliding_pairs, footprint_corners, min_distance_between_samples, rectangles_overlap
+
+L, W = 0.22, 0.107
+
+
+def test_side_by_side_and_in_line_contacts():
+    assert colliding_pairs(np.array([[0, 0, 0], [0.10, 0, 0]]), L, W) == [(0, 1)]  # in line, 10 cm apart
+    assert colliding_pairs(np.array([[0, 0, 0], [0.23, 0, 0]]), L, W) == []
+    assert colliding_pairs(np.array([[0, 0, 0], [0, 0.10, 0]]), L, W) == [(0, 1)]  # side by side
+    assert colliding_pairs(np.array([[0, 0, 0], [0, 0.11, 0]]), L, W) == []
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(-math.pi, math.pi), st.floats(0, 2 * math.pi))
+@settings(max_examples=200, deadline=None)
+def test_safety_distance_excludes_overlap_in_any_orientation(yaw_a, yaw_b, bearing):
+    # 0.25 m exceeds the sum of the half diagonals (2 x 0.1223 m): no overlap whatever the yaws
+    d = 0.25
+    a = footprint_corners(0, 0, yaw_a, L, W)
+    b = footprint_corners(d * math.cos(bearing), d * math.sin(bearing), yaw_b, L, W)
+    assert not rectangles_overlap(a, b)
+
+
+def test_between_samples_distance_of_a_crossing():
+    # a moves along +x, b along -x, 0.1 m apart laterally: they meet between the two samples
+    a = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    b = np.array([[0.5, 0.1], [-0.5, 0.1]])
+    assert min_distance_between_samples(a, b) == pytest.approx(0.1)
+    assert np.hypot(*(a - b).T).min() > 1.0  # the samples alone see nothing
+
+
+def test_between_samples_distance_of_parallel_motion():
+    t = np.linspace(0, 1, 5)
+    a = np.column_stack([t, np.zeros(5)])
+    assert min_distance_between_samples(a, a + [0, 0.3]) == pytest.approx(0.3)

@@ -1,0 +1,35 @@
+"""The closed-loop matrix of the controller issue: N in {2, 4, 6, 8}, seeds 1-5, both controllers.
+
+Every run must reach the formation within the default duration without collision, keep the
+safety distance (within 1 cm, sampled at the plant's 50 Hz), and SCDMPC must apply consistent
+plans; SCDMPC's mean cumulative path deviation must stay within 1.25x CMPC's on the same runs.
+"""
+
+import numpy as np
+import pytest
+
+from common.config import build_config
+from common.scenario import formation
+from deploy.inprocess import simulate
+
+SEEDS = range(1, 6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [2, 4, 6, 8])
+def test_formation_matrix(n):
+    cfg = build_config({}, [])
+    d_safe = cfg.controller.safety_distance_m
+    deviations = {"scdmpc": [], "cmpc": []}
+    for seed in SEEDS:
+        scenario = formation(n, seed, cfg)
+        for controller in deviations:
+            s = simulate(scenario, cfg, controller).summary
+            where = f"{controller} N={n} seed={seed}"
+            assert s["reached_formation"], where
+            assert s["collisions"] == 0, where
+            assert s["min_distance_m"] >= d_safe - 0.01, where
+            assert s["max_inconsistency_m"] <= 1e-3, where
+            deviations[controller].append(s["path_deviation_m"])
+    ratio = np.mean(deviations["scdmpc"]) / np.mean(deviations["cmpc"])
+    assert ratio <= 1.25, f"N={n}: SCDMPC/CMPC path deviation {ratio:.3f}"
