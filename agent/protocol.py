@@ -12,7 +12,8 @@ One step, for agent i (DESIGN.md §3.3-3.5):
    and the obstacles (non-neighbours within reach, predicted at their current input);
 2. solve the local OCP for V_i (outer iteration 0: path references);
 3. SYNC phase, rounds r = 0, 1, ...: send the copies, receive the neighbours' copies of round r,
-   average (:mod:`agent.sync`). Each message carries ``consistent``: the sender's own vehicle's
+   average (:mod:`agent.sync`; ``owner`` rule: exact agreement after two rounds, ``metropolis``:
+   geometric convergence). Each message carries ``consistent``: the sender's own vehicle's
    copies (all of which the sender hears) agreed within tolerance. Agent i stops when every
    vehicle of V_i is flagged consistent and sends a last message marked ``final``; a neighbour
    that is still iterating keeps using the final values. Averaging is a convex combination, so
@@ -41,7 +42,7 @@ import numpy as np
 
 from agent.feasibility import check_plans
 from agent.ocp import MultiVehicleOcp, reference_guess
-from agent.sync import average, metropolis_weights, spread, unwrap_like
+from agent.sync import average, metropolis_weights, owner_weights, spread, unwrap_like
 from common.config import Config
 from common.graph import CouplingGraph, coupling_graph
 from common.messages import PHASE_DECISION, PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
@@ -155,7 +156,7 @@ class ScdmpcAgent:
         # here, because neither of the two plans it (each sees the other as an obstacle instead).
         self.edges = self.graph.subgraph_edges(self.id)
         self.diameter = self.graph.component_diameter(self.id)
-        self.weights = {j: metropolis_weights(self.graph, self.id, j) for j in self.nodes}
+        self.weights = {j: metropolis_weights(self.graph, self.id, j) for j in self.nodes}  # sync_rule metropolis
         self.obstacles = self._obstacles(states)
         self.outer = 0
         self.solver_time_ns = 0
@@ -312,10 +313,21 @@ class ScdmpcAgent:
         if flagged or ph.round > self.cfg.controller.max_sync_rounds:
             ph.done = True
             self.sync_converged = flagged
+            if flagged and self.cfg.controller.sync_rule == "owner":
+                # agreement within tolerance may come before the owner's mean was adopted (round 2); take
+                # each neighbour's own copy now so that every copy equals the plan its owner applies
+                for q in self.neighbours:
+                    self.copies[q] = heard[q][q]
             return [self._message(PHASE_SYNC, ph.round, consistent=self.consistent_own, final=True)] + self._after_sync()
         for j in self.nodes:  # every holder in S_ij is a neighbour of mine, so every weight has its copy
-            self.copies[j] = average(heard[j], self.weights[j], self.id)
+            self.copies[j] = average(heard[j], self._round_weights(j, ph.round), self.id)
         return [self._message(PHASE_SYNC, ph.round, consistent=self.consistent_own)]
+
+    def _round_weights(self, j: int, new_round: int) -> dict[int, float]:
+        """Coefficients of the update that produces the copies of round ``new_round`` (see agent.sync)."""
+        if self.cfg.controller.sync_rule == "metropolis":
+            return self.weights[j]
+        return owner_weights(self.graph, self.id, j, new_round)
 
     def _after_sync(self) -> list[PlanMessage]:
         if not self.neighbours:

@@ -1,4 +1,4 @@
-"""Synchronization of predictions (paper Alg. 2) with normalized (Metropolis) weights.
+"""Synchronization of predictions (paper Alg. 2) with normalized weights: two rules.
 
 Agent i holds a copy x_{i->j} of the plan of every j in V_i. For a fixed vehicle j the holders are
 V_j, and agent i averages over the holders it can hear, S_ij = V_i ∩ V_j::
@@ -16,6 +16,15 @@ contains the star around j), so the iteration converges to the *arithmetic mean*
 initial copies: every prediction counts once, whatever the degrees. Each update is a convex
 combination, so the spread of the copies of j never grows, even when some holders have stopped
 (frozen copies lie inside the convex hull): that is what makes the distributed termination safe.
+
+**Owner rule (default, ``controller.sync_rule = "owner"``).** Every holder of a copy of j is j's
+neighbour, so vehicle j's own agent hears *all* copies of j. In the first round j averages them
+with uniform weights 1/|V_j| (the exact arithmetic mean); in the second round every other holder
+adopts j's copy (weight 1 on q = j, 0 elsewhere). These are normalized weights of the same update
+form, chosen per round; the result is the same arithmetic mean the Metropolis iteration converges
+to, reached exactly (bit for bit) in two rounds instead of geometrically in ~20 (measured: mean
+14 rounds per step at 8 vehicles with Metropolis and tolerance 5e-4), which matters when every
+round costs a network latency. Metropolis stays available for comparison.
 
 Angles: every copy of vehicle j starts from the same measured yaw and the OCP keeps yaw
 continuous (never wrapped), so copies are averaged as real numbers; this is the circular mean
@@ -46,6 +55,18 @@ def metropolis_weights(graph: CouplingGraph, i: int, j: int) -> dict[int, float]
             weights[q] = 1.0 / (1.0 + max(d_i, d_q))
     weights[i] = 1.0 - sum(weights.values())
     return weights
+
+
+def owner_weights(graph: CouplingGraph, i: int, j: int, new_round: int) -> dict[int, float]:
+    """Coefficients of the owner rule for agent i's copy of j in the update to round ``new_round``."""
+    if i == j:
+        if new_round == 1:
+            holders = graph.subgraph_nodes(j)  # S_jj = V_j: the owner hears every copy
+            return {q: 1.0 / len(holders) for q in holders}
+        return {i: 1.0}  # the owner keeps the mean
+    if new_round == 1:
+        return {i: 1.0}  # wait for the owner's mean
+    return {j: 1.0}  # adopt the owner's copy
 
 
 def unwrap_like(copy: np.ndarray, reference: np.ndarray) -> np.ndarray:

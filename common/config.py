@@ -65,6 +65,8 @@ class ControllerConfig:
     solver_max_iter: int = _f(100, "1", "iteration limit of the NLP solver", lo=1)
     solver_tolerance: float = _f(1e-5, "1", "KKT tolerance of the NLP solver (fatrop's 1e-8 default stalls near the optimum)",
                                  lo=1e-12)
+    sync_rule: str = _f("owner", "-", "synchronization weights: owner (exact in 2 rounds) or metropolis (iterative)",
+                        choices=("owner", "metropolis"))
     sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(3, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)

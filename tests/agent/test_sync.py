@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 import agent.protocol as protocol
 from agent.ocp import OcpResult
-from agent.sync import average, holders_heard, metropolis_weights, spread
+from agent.sync import average, holders_heard, metropolis_weights, owner_weights, spread
 from common.config import build_config
 from common.graph import CouplingGraph
 from common.model import VehicleModel
@@ -56,6 +56,21 @@ def test_synchronous_iteration_converges_to_the_mean_of_the_initial_copies(graph
             assert c == pytest.approx(mean, abs=1e-8)
 
 
+@given(connected_graphs(), st.integers(0, 2**31 - 1))
+@settings(max_examples=40, deadline=None)
+def test_owner_rule_gives_the_exact_mean_in_two_rounds(graph, seed):
+    rng = np.random.default_rng(seed)
+    for j in range(graph.n):
+        holders = graph.subgraph_nodes(j)
+        copies = {q: rng.normal(size=(4, 5)) * [1, 1, 0.3, 1, 1] for q in holders}
+        mean = sum(copies.values()) / len(copies)
+        for new_round in (1, 2):
+            copies = {i: average(copies, owner_weights(graph, i, j, new_round), i) for i in holders}
+        for c in copies.values():
+            assert np.array_equal(c, copies[j])
+        assert copies[j] == pytest.approx(mean, abs=1e-12)
+
+
 def test_angles_are_averaged_across_the_wrap():
     a = np.zeros((2, 5))
     b = np.zeros((2, 5))
@@ -90,10 +105,11 @@ class _FakeBank:
         return self.ocp
 
 
-@given(connected_graphs(), st.integers(0, 1000))
+@pytest.mark.parametrize("rule", ["owner", "metropolis"])
+@given(graph=connected_graphs(), seed=st.integers(0, 1000))
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-def test_distributed_protocol_reaches_consistency_and_one_decision(graph, seed):
-    cfg = build_config({}, ["controller.horizon_steps=6", "controller.obstacle_slots=0"])
+def test_distributed_protocol_reaches_consistency_and_one_decision(rule, graph, seed):
+    cfg = build_config({}, ["controller.horizon_steps=6", "controller.obstacle_slots=0", f"controller.sync_rule={rule}"])
     model = VehicleModel(cfg.vehicle)
     n = graph.n
     pts = np.column_stack([np.linspace(0, 1, 50), np.zeros(50), np.zeros(50), np.linspace(0, 1, 50)])
