@@ -70,7 +70,8 @@ class CentralController:
         out = []
         for j in range(self.n):
             cmd = Command(sender=CENTRAL_ID, step=states_msg.step, vehicle_id=j, start_time_ns=states_msg.sim_time_ns,
-                          dt_ns=dt_ns, inputs=plans[j, 1:, SPEED:STEER + 1].copy(), fallback=not feasible)
+                          dt_ns=dt_ns, inputs=plans[j, 1:, SPEED:STEER + 1].copy(), plan=plans[j].copy(),
+                          fallback=not feasible)
             out.append(StepResult(command=cmd, metrics=metrics, plan=plans[j], copies={}))
         return out
 

@@ -147,7 +147,8 @@ class ScdmpcAgent:
         self.states = states
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
         cc = self.cfg.coupling
-        self.graph: CouplingGraph = coupling_graph(states[:, :2], cc.radius_m, cc.max_degree)
+        self.graph: CouplingGraph = coupling_graph(states[:, :2], cc.radius_m, cc.max_degree,
+                                                   states_msg.controlled_mask())
         self.nodes = self.graph.subgraph_nodes(self.id)  # V_i, sorted
         self.neighbours = self.graph.neighbours(self.id)
         # E_i, on which the synchronized plans are checked. The OCP enforces the safety distance between
@@ -275,10 +276,8 @@ class ScdmpcAgent:
 
     def _message(self, phase: int, rnd: int, *, consistent: bool = False, infeasible: bool = False,
                  final: bool = False) -> PlanMessage:
-        ids = np.array(self.nodes, dtype=np.int64)
+        ids = np.array(self.nodes, dtype=np.int64)  # also the recipients (all but me), in both phases
         plans = np.array([self.copies[j] for j in self.nodes]) if phase == PHASE_SYNC else np.zeros((0, self.n_p + 1, 5))
-        if phase == PHASE_DECISION:
-            ids = np.zeros(0, dtype=np.int64)
         return PlanMessage(sender=self.id, step=self.step, outer=self.outer, round=rnd, phase=phase, vehicle_ids=ids,
                            plans=plans, final=final, consistent=consistent, infeasible=infeasible)
 
@@ -376,7 +375,13 @@ class ScdmpcAgent:
                 worst = max(worst, float(np.hypot(*(theirs[:, :2] - self.copies[q][:, :2]).T).max()))
         return worst
 
-    def _finish(self, apply: bool, deadline_missed: bool = False) -> None:
+    def abort_step(self, reason: str) -> None:
+        """Give up the current step (a neighbour is gone): fall back now, report ``reason``."""
+        if self.result is None and self.step >= 0:
+            self._finish(apply=False, status=reason)
+            self._stamp_time()
+
+    def _finish(self, apply: bool, deadline_missed: bool = False, status: str | None = None) -> None:
         if apply:
             plan = unwrap_like(self.copies[self.id], self.copies[self.id])
             self._prev_copies = {j: c.copy() for j, c in self.copies.items()}
@@ -391,8 +396,8 @@ class ScdmpcAgent:
         inconsistency = self._inconsistency() if apply and self.neighbours else 0.0
         dt_ns = int(round(self.dt_s * 1e9))
         command = Command(sender=self.id, step=self.step, vehicle_id=self.id, start_time_ns=self.sim_time_ns,
-                          dt_ns=dt_ns, inputs=plan[1:, SPEED:STEER + 1].copy(), fallback=fallback)
-        status = "ok" if apply else ("deadline" if deadline_missed else "infeasible")
+                          dt_ns=dt_ns, inputs=plan[1:, SPEED:STEER + 1].copy(), plan=plan.copy(), fallback=fallback)
+        status = status or ("ok" if apply else ("deadline" if deadline_missed else "infeasible"))
         metrics = AgentMetrics(sender=self.id, step=self.step, computation_time_ns=0, solver_time_ns=self.solver_time_ns,
                                sync_rounds=self.sync_rounds, outer_iterations=self.outer + 1,
                                solver_failures=self.solver_failures, fallback=fallback, deadline_missed=deadline_missed,

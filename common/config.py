@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,96 @@ class SimConfig:
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
 
 
+LINK_NAME = re.compile(r"^(wifi:\d+|eth:\d+->\d+)$")
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """delay_ms [ms] mean one-way delay, jitter_ms [ms] its standard deviation, loss [0..1]."""
+
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+
+    @staticmethod
+    def parse(data: Any, where: str, base: LinkSettings | None = None) -> LinkSettings:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a table with delay_ms, jitter_ms, loss")
+        unknown = set(data) - {"delay_ms", "jitter_ms", "loss"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; expected delay_ms, jitter_ms, loss")
+        values = {}
+        for k, v in data.items():
+            if isinstance(v, str):
+                try:
+                    v = float(v)
+                except ValueError:
+                    raise ConfigError(f"{where}.{k}: expected a number, got {v!r}") from None
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"{where}.{k}: expected a non-negative number, got {v!r}")
+            if k == "loss" and v > 1:
+                raise ConfigError(f"{where}.loss: expected a probability in [0, 1], got {v}")
+            values[k] = float(v)
+        return replace(base or LinkSettings(), **values)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Defaults for all WiFi and all Ethernet links, per-link overrides, and the random seed."""
+
+    wifi: LinkSettings = field(default_factory=LinkSettings)
+    eth: LinkSettings = field(default_factory=LinkSettings)
+    links: dict[str, LinkSettings] = field(default_factory=dict)
+    seed: int = 0
+
+    @staticmethod
+    def parse(data: dict[str, Any] | None) -> NetworkConfig:
+        """Parse a TOML ``[network]`` table: ``wifi``/``eth`` tables, ``links`` table, ``seed``."""
+        data = data or {}
+        if not isinstance(data, dict):
+            raise ConfigError("[network]: expected a table")
+        unknown = set(data) - {"wifi", "eth", "links", "seed"}
+        if unknown:
+            raise ConfigError(f"[network]: unknown key(s) {', '.join(sorted(unknown))}; expected wifi, eth, links, seed")
+        wifi = LinkSettings.parse(data.get("wifi", {}), "network.wifi")
+        eth = LinkSettings.parse(data.get("eth", {}), "network.eth")
+        links = {}
+        raw_links = data.get("links", {})
+        if not isinstance(raw_links, dict):
+            raise ConfigError("network.links: expected a table of link name -> settings")
+        for name, settings in raw_links.items():
+            if not LINK_NAME.match(name):
+                raise ConfigError(f"network.links: link name {name!r}: expected wifi:<i> or eth:<q>-><j>")
+            base = wifi if name.startswith("wifi") else eth
+            links[name] = LinkSettings.parse(settings, f"network.links.{name!r}", base)
+        seed = data.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ConfigError(f"network.seed: expected an integer, got {seed!r}")
+        return NetworkConfig(wifi=wifi, eth=eth, links=links, seed=seed)
+
+    def to_dict(self) -> dict[str, Any]:
+        def d(s: LinkSettings) -> dict[str, float]:
+            return {"delay_ms": s.delay_ms, "jitter_ms": s.jitter_ms, "loss": s.loss}
+
+        return {"wifi": d(self.wifi), "eth": d(self.eth), "links": {k: d(v) for k, v in self.links.items()},
+                "seed": self.seed}
+
+    def with_defaults(self, wifi: dict[str, float] | None = None, eth: dict[str, float] | None = None) -> NetworkConfig:
+        """A copy with some default settings replaced (command-line flags)."""
+        return replace(self, wifi=LinkSettings.parse(wifi or {}, "wifi", self.wifi),
+                       eth=LinkSettings.parse(eth or {}, "eth", self.eth))
+
+
+@dataclass(frozen=True)
+class LabConfig:
+    """The lab simulator: step clock (DESIGN.md §4, Time)."""
+
+    clock: str = _f("simulated", "-", "simulated (waits for every agent) or realtime (wall-clock periods)",
+                    choices=("simulated", "realtime"))
+    time_scale: float = _f(1.0, "1", "real time only: wall seconds per simulated second (2 = half speed)", lo=0.01)
+    ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1)
+
+
 @dataclass(frozen=True)
 class Config:
     vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
@@ -120,9 +211,12 @@ class Config:
     coupling: CouplingConfig = dataclasses.field(default_factory=CouplingConfig)
     scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
     sim: SimConfig = dataclasses.field(default_factory=SimConfig)
+    lab: LabConfig = dataclasses.field(default_factory=LabConfig)
+    network: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        return {f.name: _section_dict(getattr(self, f.name)) for f in fields(self)}
+        return {f.name: (self.network.to_dict() if f.name == "network" else _section_dict(getattr(self, f.name)))
+                for f in fields(self)}
 
 
 def _section_dict(section: Any) -> dict[str, Any]:
@@ -195,7 +289,14 @@ def build_config(data: dict[str, Any] | None = None, overrides: list[str] | None
         data.setdefault(section, {})
         if not isinstance(data[section], dict):
             raise ConfigError(f"[{section}]: expected a table")
-        data[section][name] = value.strip()
+        if section == "network":  # nested: network.eth.delay_ms=5, network.links.eth:0->1.loss=0.1
+            table = data[section]
+            *path, leaf = name.split(".") if not name.startswith("links.") else ["links", *name[6:].rsplit(".", 1)]
+            for part in path:
+                table = table.setdefault(part, {})
+            table[leaf] = value.strip() if leaf != "seed" else _int_or_error(value.strip(), "network.seed")
+        else:
+            data[section][name] = value.strip()
     sections = {f.name: f for f in fields(Config)}
     built = {}
     for name, value in data.items():
@@ -204,6 +305,9 @@ def build_config(data: dict[str, Any] | None = None, overrides: list[str] | None
         if not isinstance(value, dict):
             raise ConfigError(f"[{name}]: expected a table of settings")
     for name, sf in sections.items():
+        if name == "network":
+            built[name] = NetworkConfig.parse(data.get(name))
+            continue
         cls = sf.default_factory  # type: ignore[misc]
         given = data.get(name, {})
         known = {f.name: f for f in fields(cls)}
@@ -214,6 +318,13 @@ def build_config(data: dict[str, Any] | None = None, overrides: list[str] | None
     cfg = Config(**built)
     _check_consistency(cfg)
     return cfg
+
+
+def _int_or_error(text: str, where: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ConfigError(f"{where}: expected an integer, got {text!r}") from None
 
 
 def _check_consistency(cfg: Config) -> None:
@@ -248,6 +359,9 @@ def describe() -> str:
     """Every setting with its default, unit and meaning, as a TOML document of comments."""
     lines = ["# SCDMPC fleet configuration: every setting, its default and unit."]
     for sf in fields(Config):
+        if sf.name == "network":
+            lines.append(NETWORK_DOC)
+            continue
         cls = sf.default_factory  # type: ignore[misc]
         lines.append(f"\n[{sf.name}]  # {cls.__doc__.strip().splitlines()[0]}")
         for f in fields(cls):
@@ -262,3 +376,12 @@ def describe() -> str:
                 text = repr(default)
             lines.append(f"{f.name} = {text}  # [{f.metadata['unit']}] {f.metadata['doc']}")
     return "\n".join(lines) + "\n"
+
+
+NETWORK_DOC = """
+[network]  # emulated links (lab simulator): delay [ms] mean, jitter [ms] std. dev., loss probability
+seed = 0  # random seed of the link emulation
+wifi = { delay_ms = 0.0, jitter_ms = 0.0, loss = 0.0 }  # every vehicle <-> compute node link, both ways
+eth = { delay_ms = 0.0, jitter_ms = 0.0, loss = 0.0 }  # every compute node -> compute node link
+
+[network.links]  # per-link overrides, e.g. "eth:0->1" = { delay_ms = 50.0 } or "wifi:2" = { loss = 0.1 }"""

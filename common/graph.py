@@ -63,13 +63,20 @@ class CouplingGraph:
         return max(max(self._distances(a).values()) for a in self.component(i))
 
 
-def coupling_graph(positions: np.ndarray, radius_m: float, max_degree: int) -> CouplingGraph:
-    """Graph over positions (N, 2): nearest-first pairs within radius_m, each degree <= max_degree."""
+def coupling_graph(positions: np.ndarray, radius_m: float, max_degree: int,
+                   active: np.ndarray | None = None) -> CouplingGraph:
+    """Graph over positions (N, 2): nearest-first pairs within radius_m, each degree <= max_degree.
+
+    Vehicles with ``active`` False (no agent controls them) get no edges.
+    """
     positions = np.asarray(positions, dtype=float)
     n = len(positions)
+    live = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
     candidates = []
     for i in range(n):
         for j in range(i + 1, n):
+            if not (live[i] and live[j]):
+                continue
             d = float(np.hypot(*(positions[i] - positions[j])))
             if d < radius_m:
                 candidates.append((d, i, j))

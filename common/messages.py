@@ -17,23 +17,39 @@ PHASE_SYNC = 0
 PHASE_DECISION = 1
 
 
+def _all_controlled() -> np.ndarray:
+    return np.zeros(0, dtype=np.uint8)
+
+
 @dataclass(frozen=True)
 class VehicleStates:
-    """Step trigger and state list from the lab: states (N, 5) [x, y, yaw, speed, steering] by vehicle id."""
+    """Step trigger and state list from the lab: states (N, 5) [x, y, yaw, speed, steering] by vehicle id.
+
+    controlled: (N,) uint8, 1 where an agent controls the vehicle (0: its agent is gone, the vehicle
+    stops by itself); empty means all are controlled.
+    """
 
     sender: str
     step: int
     sim_time_ns: int
     states: np.ndarray
+    controlled: np.ndarray = field(default_factory=_all_controlled)
     round: int = 0
     schema: int = SCHEMA_VERSION
+
+    def controlled_mask(self) -> np.ndarray:
+        n = len(self.states)
+        if len(self.controlled) != n:
+            return np.ones(n, dtype=bool)
+        return np.asarray(self.controlled, dtype=bool)
 
 
 @dataclass(frozen=True)
 class PlanMessage:
     """One protocol round of agent ``sender``: its copies of the plans of ``vehicle_ids``.
 
-    plans: (M, N_p + 1, 5) predicted states; phase: PHASE_SYNC or PHASE_DECISION; final: the
+    vehicle_ids: V_sender (sorted); the message is for every agent of it but the sender.
+    plans: (M, N_p + 1, 5) predicted states (empty in the decision phase); phase: PHASE_SYNC or PHASE_DECISION; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen.
@@ -52,9 +68,16 @@ class PlanMessage:
     schema: int = SCHEMA_VERSION
 
 
+def _no_plan() -> np.ndarray:
+    return np.zeros((0, 5))
+
+
 @dataclass(frozen=True)
 class Command:
-    """Input sequence for a vehicle: inputs (N_p, 2) [speed, steering], each held for dt_ns from start_time_ns."""
+    """Input sequence for a vehicle: inputs (N_p, 2) [speed, steering], each held for dt_ns from start_time_ns.
+
+    plan: (N_p + 1, 5) the predicted states the inputs belong to (for the log and the metrics).
+    """
 
     sender: int
     step: int
@@ -62,6 +85,7 @@ class Command:
     start_time_ns: int
     dt_ns: int
     inputs: np.ndarray
+    plan: np.ndarray = field(default_factory=_no_plan)
     fallback: bool = False
     round: int = 0
     schema: int = SCHEMA_VERSION

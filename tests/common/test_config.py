@@ -51,6 +51,7 @@ def test_describe_documents_every_field_and_is_valid_toml():
     text = describe()
     data = tomllib.loads(text)
     assert build_config(data) == Config()
-    for section in Config().to_dict().values():
+    for section_name, section in Config().to_dict().items():
         for name in section:
-            assert f"\n{name} = " in text
+            assert f"\n{name} = " in text or (section_name, name) == ("network", "links")
+    assert "[network.links]" in text

@@ -1,0 +1,72 @@
+"""Zenoh session set-up: the one place that builds session configs (DESIGN.md §4; Zenoh notes).
+
+Multicast and gossip scouting are off, endpoints are explicit loopback TCP, shared memory is off
+(a shared-memory transfer would bypass the emulated fabric), and every session is closed on every
+exit path by :func:`open_session` used as a context manager.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import struct
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import zenoh
+
+STAMP = struct.Struct("<q")  # attachment: send time [ns, wall clock]
+
+
+def session_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+    """Config for a ``router``, ``peer`` or ``client`` session on explicit endpoints."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps(listen or []))
+    cfg.insert_json5("connect/endpoints", json.dumps(connect or []))
+    if mode == "client":
+        # keep retrying while the router comes up instead of failing at once
+        cfg.insert_json5("connect/timeout_ms", "10000")
+    return cfg
+
+
+@contextlib.contextmanager
+def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
+    """Open a session and close it on every exit path (an open session can hang the interpreter)."""
+    session = zenoh.open(cfg)
+    try:
+        yield session
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()
+
+
+def free_tcp_port() -> int:
+    """A currently free TCP port on 127.0.0.1 (for parallel runs and tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def stamp_now() -> bytes:
+    return STAMP.pack(time.time_ns())
+
+
+def read_stamp(sample: Any) -> int | None:
+    """The send time carried in a sample's attachment, or None."""
+    att = sample.attachment
+    if att is None:
+        return None
+    raw = att.to_bytes()
+    if len(raw) != STAMP.size:
+        return None
+    return int(STAMP.unpack(raw)[0])
