@@ -35,7 +35,7 @@ class Keys:
         self.run_id = run_id
         self.prefix = f"scdmpc/{run_id}"
 
-    def state(self, i: int) -> str:
+    def state(self, i: int | str) -> str:
         return f"{self.prefix}/wifi/{i}/state"
 
     def command(self, i: int) -> str:
@@ -53,13 +53,13 @@ class Keys:
     def link(self, src: int, dst: int) -> str:
         return f"{self.prefix}/eth/{src}/{dst}"
 
-    def metrics(self, i: int) -> str:
+    def metrics(self, i: int | str) -> str:
         return f"{self.prefix}/agent/{i}/metrics"
 
     def all_metrics(self) -> str:
         return f"{self.prefix}/agent/*/metrics"
 
-    def agent_alive(self, i: int) -> str:
+    def agent_alive(self, i: int | str) -> str:
         return f"{self.prefix}/alive/agent/{i}"
 
     def all_agents_alive(self) -> str:
@@ -79,6 +79,16 @@ class Keys:
 
     def truth(self) -> str:
         return f"{self.prefix}/lab/truth"
+
+    def node_of(self, key: str) -> str | None:
+        """The node name in ``P/agent/<node>/...`` or ``P/alive/agent/<node>`` (an id or ``central``)."""
+        rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
+        parts = rest.split("/")
+        if len(parts) >= 2 and parts[0] == "agent":
+            return parts[1]
+        if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
+            return parts[2]
+        return None
 
     def agent_of(self, key: str) -> int | None:
         """The agent id in ``P/agent/<i>/...`` or ``P/alive/agent/<i>`` keys, else None."""

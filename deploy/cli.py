@@ -171,6 +171,32 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK if summary["reached_formation"] and summary["collisions"] == 0 else EXIT_NOT_REACHED
 
 
+def cmd_launch(args: argparse.Namespace) -> int:
+    from deploy.launch import network_overrides, run_fleet
+
+    args.overrides = [*network_overrides(args), *args.overrides]
+    cfg, scenario = prepare_run(args)
+    summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet)
+    if not args.quiet:
+        print_result(summary)
+        net = summary["network"]
+        print(f"  processes                {len(summary['processes'])} "
+              f"({', '.join(sorted({p['role'] for p in summary['processes']}))}), failures: {len(summary['process_failures'])}")
+        print(f"  messages relayed         {net['messages_relayed']}, dropped {sum(net['messages_dropped'].values())}")
+        for kind in ("eth", "wifi"):
+            d = net[f"{kind}_delay_ms"]
+            if d["count"]:
+                print(f"  {kind} delay p50 / p99     {d['p50']:.2f} / {d['p99']:.2f} ms ({d['count']} messages)")
+        print(f"  log                      {args.out / 'run.mcap'}")
+    return EXIT_OK if summary["reached_formation"] and summary["collisions"] == 0 else EXIT_NOT_REACHED
+
+
+def cmd_netem(args: argparse.Namespace) -> int:
+    from deploy.launch import cmd_netem as run
+
+    return run(args)
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.check is not None:
         load_config(args.check)
@@ -192,6 +218,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="in-process closed-loop simulation of the formation scenario")
     add_run_options(p)
     p.set_defaults(func=cmd_sim)
+    p = sub.add_parser("launch", help="run the networked fleet: lab simulator + one process per agent over Zenoh")
+    add_run_options(p)
+    from deploy.launch import add_launch_options
+
+    add_launch_options(p)
+    p.set_defaults(func=cmd_launch)
+    p = sub.add_parser("netem", help="change the emulated links of a running fleet (recorded in its MCAP log)")
+    p.add_argument("--run", type=Path, required=True, help="the running fleet's output directory")
+    p.add_argument("target", help="wifi | eth (every link of the kind) | wifi:<i> | eth:<q>-><j> | show")
+    p.add_argument("--delay", dest="delay_ms", type=float, default=None, metavar="MS", help="mean one-way delay [ms]")
+    p.add_argument("--jitter", dest="jitter_ms", type=float, default=None, metavar="MS", help="delay std. dev. [ms]")
+    p.add_argument("--loss", dest="loss", type=float, default=None, metavar="P", help="loss probability")
+    p.set_defaults(func=cmd_netem)
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

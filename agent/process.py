@@ -1,0 +1,233 @@
+"""The agent process: one per vehicle (or one central CMPC process), a thin shell around the core.
+
+It opens its own Zenoh session (client of the lab's router, multicast scouting off, explicit
+loopback endpoint), declares a liveliness token, subscribes to its vehicle's state key and to the
+per-link keys of its *current* coupling neighbours only (declared and undeclared as the graph
+changes), and runs the same :class:`agent.protocol.ScdmpcAgent` (or :class:`CentralController`)
+as ``scdmpc sim``. Callbacks only enqueue; the main thread does the work. The session is closed
+on every exit path; SIGTERM and SIGINT end the process cleanly, and so does the death of the
+launcher (parent process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import queue
+import signal
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+from agent.cmpc import CentralController
+from agent.protocol import ScdmpcAgent, SolverBank, StepResult
+from common import codec
+from common.errors import CodecError, ConfigError
+from common.graph import coupling_graph
+from common.keys import Keys
+from common.messages import PlanMessage, VehicleStates
+from common.model import VehicleModel
+from common.runspec import RunSpec
+from common.transport import open_session, read_stamp, session_config, stamp_now
+
+INBOX_CAPACITY = 5000
+
+
+class AgentShell:
+    """Wires one agent (``agent_id`` >= 0) or the central controller (``agent_id`` None) to Zenoh."""
+
+    def __init__(self, spec: RunSpec, agent_id: int | None):
+        self.spec, self.cfg = spec, spec.cfg
+        self.keys = Keys(spec.run_id)
+        self.id = agent_id
+        self.name = "central" if agent_id is None else str(agent_id)
+        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+        self.dropped_inbox = 0
+        self.malformed = 0
+        self.stop = False
+        self.parent_pid = os.getppid()
+        self.link_subs: dict[int, Any] = {}
+        self.subscription_changes = 0
+        paths = spec.scenario.paths(self.cfg)
+        model = VehicleModel(self.cfg.vehicle)
+        t0 = time.perf_counter()
+        if agent_id is None:
+            self.central = CentralController(paths, self.cfg)
+            self.core = None
+        else:
+            bank = SolverBank(model, self.cfg)
+            bank.prebuild(min(spec.scenario.n, self.cfg.coupling.max_degree + 1))
+            self.core = ScdmpcAgent(agent_id, paths, self.cfg, bank)
+        self.build_s = time.perf_counter() - t0
+        self.period_ns = int(self.cfg.controller.dt_s * self.cfg.lab.time_scale * 1e9)
+
+    def _say(self, text: str) -> None:
+        print(f"[agent {self.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
+
+    def _enqueue(self, kind: str, sample: Any) -> None:
+        try:
+            self.inbox.put_nowait((kind, str(sample.key_expr), sample.payload.to_bytes(), read_stamp(sample),
+                                   time.time_ns(), str(sample.kind)))
+        except queue.Full:
+            self.dropped_inbox += 1
+
+    def run(self) -> int:
+        cfg = session_config("client", connect=[self.spec.endpoint])
+        with open_session(cfg) as session:
+            self.session = session
+            k = self.keys
+            state_sub = session.declare_subscriber(k.state(self.name), lambda s: self._enqueue("state", s))
+            alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), lambda s: self._enqueue("alive", s))
+            self.pub_plan = session.declare_publisher(k.egress(self.id), express=True) if self.id is not None else None
+            self.pub_metrics = session.declare_publisher(k.metrics(self.name), express=True)
+            self.pub_cmd = {j: session.declare_publisher(k.command(j), express=True)
+                            for j in ([self.id] if self.id is not None else range(self.spec.scenario.n))}
+            token = session.liveliness().declare_token(k.agent_alive(self.name))
+            self._say(f"up (solvers built in {self.build_s:.2f} s), connected to {self.spec.endpoint}")
+            try:
+                self._loop()
+            finally:
+                token.undeclare()
+                for sub in [state_sub, alive_sub, *self.link_subs.values()]:
+                    with contextlib.suppress(Exception):
+                        sub.undeclare()
+        self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.dropped_inbox})")
+        return 0
+
+    # -- main loop ----------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while not self.stop:
+            if os.getppid() != self.parent_pid:
+                self._say("launcher is gone; stopping")
+                return
+            try:
+                kind, key, payload, sent, recv, sample_kind = self.inbox.get(timeout=0.05)
+            except queue.Empty:
+                self._tick()
+                continue
+            if kind == "state":
+                self._on_state(key, payload, recv)
+            elif kind == "plan":
+                self._on_plan(key, payload)
+            elif kind == "alive" and "DELETE" in sample_kind:
+                self._on_lost(key)
+            self._tick()
+
+    def _tick(self) -> None:
+        """Real time: let the protocol notice its deadline."""
+        if self.core is not None and self.core.result is None and self.core.step >= 0 and not self._sent:
+            self._publish(self.core.advance(time.time_ns()))
+            self._maybe_finish()
+
+    def _on_state(self, key: str, payload: bytes, recv_ns: int) -> None:
+        try:
+            msg = codec.decode(payload, VehicleStates)
+            if msg.states.shape != (self.spec.scenario.n, 5):
+                raise CodecError(f"state list of shape {msg.states.shape}, expected ({self.spec.scenario.n}, 5)")
+        except CodecError as exc:
+            self.malformed += 1
+            self._say(f"dropped a malformed state list on {key}: {exc}")
+            return
+        self._recv_ns = recv_ns
+        self._sent = False
+        if self.core is None:
+            results = self.central.step(msg)
+            self._send_results(results, msg.step)
+            return
+        if self.core.result is None and self.core.step >= 0 and self.core.step < msg.step:
+            self.core.abort_step("superseded")  # a newer state list arrived before this step finished
+            self._maybe_finish()
+        cc = self.cfg.coupling
+        graph = coupling_graph(msg.states[:, :2], cc.radius_m, cc.max_degree, msg.controlled_mask())
+        self._subscribe(set(graph.neighbours(self.id)))  # before solving, so neighbours' messages find us
+        deadline = recv_ns + int(self.period_ns * self.cfg.controller.deadline_fraction) \
+            if self.cfg.lab.clock == "realtime" else None
+        self._publish(self.core.begin_step(msg, deadline))
+        self._maybe_finish()
+
+    def _subscribe(self, neighbours: set[int]) -> None:
+        for q in list(self.link_subs):
+            if q not in neighbours:
+                self.link_subs.pop(q).undeclare()
+                self.subscription_changes += 1
+        for q in sorted(neighbours - set(self.link_subs)):
+            self.link_subs[q] = self.session.declare_subscriber(self.keys.link(q, self.id),
+                                                                lambda s: self._enqueue("plan", s))
+            self.subscription_changes += 1
+
+    def _on_plan(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, PlanMessage)
+            src = int(key.rsplit("/", 2)[-2])
+            if msg.sender != src:
+                raise CodecError(f"sender {msg.sender} on the link of {src}")
+            if msg.plans.ndim != 3 or (msg.phase == 0 and msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)) \
+                    or (msg.phase == 0 and len(msg.plans) != len(msg.vehicle_ids)):
+                raise CodecError(f"plans of shape {msg.plans.shape} for {len(msg.vehicle_ids)} vehicles")
+        except (CodecError, ValueError) as exc:
+            self.malformed += 1
+            if self.malformed <= 3:
+                self._say(f"dropped a malformed message on {key}: {exc}")
+            return
+        if self.core is None:
+            return
+        self.core.receive(msg)
+        if self.core.result is None and msg.step == self.core.step:
+            self._publish(self.core.advance(time.time_ns()))
+            self._maybe_finish()
+
+    def _on_lost(self, key: str) -> None:
+        node = self.keys.node_of(key)
+        if self.core is None or node is None or not node.isdigit():
+            return
+        q = int(node)
+        if q in self.core.neighbours and self.core.result is None:
+            self._say(f"neighbour {q} is gone; falling back for step {self.core.step}")
+            self.core.abort_step("neighbour lost")
+            self._maybe_finish()
+
+    def _publish(self, messages: list[PlanMessage]) -> None:
+        for m in messages:
+            self.pub_plan.put(codec.encode(m), attachment=stamp_now())
+
+    def _maybe_finish(self) -> None:
+        if self.core is not None and self.core.result is not None and not self._sent:
+            self._send_results([self.core.result], self.core.step)
+
+    def _send_results(self, results: list[StepResult], step: int) -> None:
+        for r in results:
+            self.pub_cmd[r.command.vehicle_id].put(codec.encode(r.command), attachment=stamp_now())
+        elapsed = time.time_ns() - self._recv_ns  # from receiving the state to sending the command
+        metrics = replace(results[0].metrics, computation_time_ns=int(elapsed))
+        self.pub_metrics.put(codec.encode(metrics), attachment=stamp_now())
+        self._sent = True
+
+    _sent = True
+    _recv_ns = 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agent", description="One SCDMPC agent (or the central CMPC) of a fleet run.")
+    p.add_argument("--spec", required=True, help="run_spec.json written by scdmpc launch")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--id", type=int, help="vehicle / agent id")
+    g.add_argument("--central", action="store_true", help="run the central CMPC controller")
+    args = p.parse_args(argv)
+    try:
+        spec = RunSpec.read(args.spec)
+        if args.id is not None and not 0 <= args.id < spec.scenario.n:
+            raise ConfigError(f"--id {args.id}: expected 0..{spec.scenario.n - 1}")
+    except ConfigError as exc:
+        print(f"agent: error: {exc}", file=sys.stderr)
+        return 2
+    shell = AgentShell(spec, None if args.central else args.id)
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        shell.stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return shell.run()
+

@@ -1,0 +1,316 @@
+"""``scdmpc launch``: start, watch and stop a fleet; ``scdmpc netem``: change a running fleet's links.
+
+The launcher starts the lab simulator (which hosts the Zenoh router), waits for its liveliness
+token, starts one agent process per vehicle (or the central CMPC process), waits for every
+agent's token (liveliness, never sleeps), tells the lab to start, shows progress, and when the
+lab is done, stops every process and writes ``DIR/summary.json``. Every exit path (the end, a
+crashed lab, a timeout, Ctrl-C, an exception) goes through :meth:`Fleet.shutdown`: SIGTERM, then
+SIGKILL after a grace period, so no process is left behind. A crashed agent is reported and the
+run goes on (the lab stops its vehicle). Per-process logs go to ``DIR/logs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import queue
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common.config import Config
+from common.errors import ConfigError, ScdmpcError
+from common.keys import Keys
+from common.runspec import RunSpec
+from common.scenario import Scenario
+from common.transport import endpoint, free_tcp_port, open_session, session_config
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+GRACE_S = 5.0
+
+
+class FleetError(ScdmpcError):
+    """The fleet could not be brought up or the lab failed."""
+
+
+class Fleet:
+    """The processes of one run."""
+
+    def __init__(self, spec: RunSpec, out: Path, quiet: bool = False):
+        self.spec, self.out, self.quiet = spec, out, quiet
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.keys = Keys(spec.run_id)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.roles: dict[str, tuple[str, Any]] = {}
+        self._log_files: list[Any] = []
+        self.events: queue.Queue = queue.Queue(maxsize=10000)
+        self.reported_exits: set[str] = set()
+        self.failures: list[str] = []
+
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    def _spawn(self, name: str, role: str, ident: Any, module: str, extra: list[str]) -> None:
+        log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
+        self._log_files.append(log)
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        env["PYTHONUNBUFFERED"] = "1"
+        cmd = [sys.executable, "-m", module, "--spec", str(self.out / "run_spec.json"), *extra]
+        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        self.roles[name] = (role, ident)
+
+    def start_lab(self) -> None:
+        self._spawn("lab", "lab", None, "lab_sim", [])
+
+    def start_agents(self) -> list[str]:
+        if self.spec.controller == "cmpc":
+            self._spawn("central", "central", "central", "agent", ["--central"])
+            return ["central"]
+        names = []
+        for i in range(self.spec.scenario.n):
+            self._spawn(f"agent-{i}", "agent", i, "agent", ["--id", str(i)])
+            names.append(f"agent-{i}")
+        return names
+
+    def check_children(self) -> None:
+        """Report every child that exited; raise FleetError if the lab died before it was done."""
+        for name, p in self.procs.items():
+            code = p.poll()
+            if code is None or name in self.reported_exits:
+                continue
+            self.reported_exits.add(name)
+            if name == "lab":
+                if code != 0:
+                    raise FleetError(f"the lab process exited with status {code}; see {self.logs / 'lab.log'}")
+                continue
+            msg = f"{name} (pid {p.pid}) exited with status {code} during the run; see {self.logs / (name + '.log')}"
+            self.failures.append(msg)
+            self.say(f"warning: {msg}")
+
+    def wait_alive(self, session: Any, tokens: list[str], timeout_s: float, what: str) -> None:
+        """Block until every liveliness token in ``tokens`` is present (or a child dies, or timeout)."""
+        seen: set[str] = set()
+        missing = set(tokens)
+
+        def on_token(sample: Any) -> None:
+            with contextlib.suppress(queue.Full):
+                self.events.put_nowait(("alive", str(sample.key_expr), str(sample.kind)))
+
+        sub = session.liveliness().declare_subscriber(f"{self.keys.prefix}/alive/**", on_token, history=True)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while missing:
+                self.check_children()
+                for name in list(self.procs):
+                    if name in self.reported_exits and name != "lab":
+                        raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
+                if time.monotonic() > deadline:
+                    raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s")
+                try:
+                    kind, key, sample_kind = self.events.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                if kind == "alive" and "PUT" in sample_kind:
+                    seen.add(key)
+                    missing.discard(key)
+        finally:
+            sub.undeclare()
+
+    def shutdown(self) -> dict[str, int | None]:
+        """Stop every process: SIGTERM, wait, SIGKILL. Returns exit statuses."""
+        for name, p in self.procs.items():
+            if p.poll() is None and name != "lab":
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        lab = self.procs.get("lab")
+        deadline = time.monotonic() + GRACE_S
+        for name, p in self.procs.items():
+            if name == "lab":
+                continue
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        if lab is not None and lab.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                lab.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                lab.wait(timeout=GRACE_S)
+        for name, p in self.procs.items():
+            if p.poll() is None:
+                self.say(f"{name} (pid {p.pid}) did not stop; killing it")
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+                p.wait()
+        for f in self._log_files:
+            f.close()
+        return {name: p.returncode for name, p in self.procs.items()}
+
+    def processes(self) -> list[dict[str, Any]]:
+        return [{"role": role, "id": ident, "pid": self.procs[name].pid, "exit_status": self.procs[name].returncode}
+                for name, (role, ident) in self.roles.items()]
+
+
+def network_overrides(args: argparse.Namespace) -> list[str]:
+    out = []
+    for flag, key in (("wifi_delay", "network.wifi.delay_ms"), ("wifi_jitter", "network.wifi.jitter_ms"),
+                      ("eth_delay", "network.eth.delay_ms"), ("eth_jitter", "network.eth.jitter_ms")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            out.append(f"{key}={value}")
+    if getattr(args, "loss", None) is not None:
+        out += [f"network.wifi.loss={args.loss}", f"network.eth.loss={args.loss}"]
+    if getattr(args, "clock", None):
+        out.append(f"lab.clock={args.clock}")
+    if getattr(args, "time_scale", None) is not None:
+        out.append(f"lab.time_scale={args.time_scale}")
+    return out
+
+
+class Progress:
+    def __init__(self, quiet: bool):
+        self.quiet, self.tty, self.last = quiet, sys.stderr.isatty(), -1
+        self.t0 = time.monotonic()
+
+    def show(self, info: dict) -> None:
+        if self.quiet:
+            return
+        done, total = int(info.get("step", 0)), max(int(info.get("total", 1)), 1)
+        elapsed = time.monotonic() - self.t0
+        lost = f", lost: {', '.join(info['lost'])}" if info.get("lost") else ""
+        if self.tty:
+            sys.stderr.write(f"\rfleet: step {done}/{total}  {elapsed:5.1f} s{lost}   ")
+            sys.stderr.flush()
+        elif int(10 * done / total) != self.last:
+            self.last = int(10 * done / total)
+            sys.stderr.write(f"fleet: step {done}/{total} ({elapsed:.1f} s){lost}\n")
+
+
+def _raise_interrupt(*_: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
+              quiet: bool = False) -> dict[str, Any]:
+    """Run a fleet to completion and return the summary (also written to out/summary.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
+                   cfg=cfg, scenario=scenario, out_dir=out.resolve())
+    spec.write(out / "run_spec.json")
+    if timeout_s is None:
+        timeout_s = 120 + cfg.sim.duration_s * (cfg.lab.time_scale if cfg.lab.clock == "realtime" else 6.0)
+    fleet = Fleet(spec, out, quiet)
+    progress = Progress(quiet)
+    interrupted = False
+    error: str | None = None
+    old_handler = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # a terminated launcher still stops its fleet
+    try:
+        fleet.start_lab()
+        fleet.say(f"lab started (pid {fleet.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
+        with open_session(session_config("client", connect=[spec.endpoint])) as session:
+            keys = Keys(spec.run_id)
+            fleet.wait_alive(session, [keys.lab_alive()], cfg.lab.ready_timeout_s, "lab")
+            names = fleet.start_agents()
+            tokens = [keys.agent_alive("central")] if controller == "cmpc" else [keys.agent_alive(i) for i in range(scenario.n)]
+            fleet.wait_alive(session, tokens, cfg.lab.ready_timeout_s, "agents")
+            fleet.say(f"{len(names)} agent process(es) up; starting")
+
+            def on_progress(sample: Any) -> None:
+                with contextlib.suppress(queue.Full, ValueError):
+                    fleet.events.put_nowait(("progress", json.loads(sample.payload.to_bytes())))
+
+            sub = session.declare_subscriber(keys.progress(), on_progress)
+            session.put(keys.control(), b"start")
+            deadline = time.monotonic() + timeout_s
+            lab = fleet.procs["lab"]
+            try:
+                while lab.poll() is None:
+                    fleet.check_children()
+                    if time.monotonic() > deadline:
+                        raise FleetError(f"timeout: the run did not finish within {timeout_s:.0f} s")
+                    try:
+                        kind, info, *_ = fleet.events.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                    if kind == "progress":
+                        progress.show(info)
+                fleet.check_children()
+            finally:
+                sub.undeclare()
+                if lab.poll() is None:
+                    session.put(keys.control(), b"stop")
+    except KeyboardInterrupt:
+        interrupted = True
+        error = "interrupted"
+    except FleetError as exc:
+        error = str(exc)
+    finally:
+        if not quiet and progress.tty:
+            sys.stderr.write("\n")
+        statuses = fleet.shutdown()
+        signal.signal(signal.SIGTERM, old_handler)
+    lab_summary_path = out / "lab_summary.json"
+    if not lab_summary_path.exists():
+        raise FleetError(error or f"the lab wrote no summary; see {out / 'logs' / 'lab.log'}")
+    summary = json.loads(lab_summary_path.read_text())
+    summary["processes"] = fleet.processes()
+    summary["process_failures"] = fleet.failures
+    summary["exit_statuses"] = statuses
+    if error:
+        summary["error"] = error
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, out / "summary.json")
+    if interrupted:
+        raise KeyboardInterrupt
+    if error:
+        raise FleetError(error)
+    return summary
+
+
+def add_launch_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("simulated", "realtime"), default=None,
+                   help="simulated: the lab waits for every agent (default); realtime: wall-clock periods")
+    p.add_argument("--time-scale", type=float, default=None, help="real time only: wall s per simulated s (default 1)")
+    p.add_argument("--wifi-delay", type=float, default=None, metavar="MS", help="mean one-way WiFi delay [ms]")
+    p.add_argument("--wifi-jitter", type=float, default=None, metavar="MS", help="WiFi delay standard deviation [ms]")
+    p.add_argument("--eth-delay", type=float, default=None, metavar="MS", help="mean one-way Ethernet delay [ms]")
+    p.add_argument("--eth-jitter", type=float, default=None, metavar="MS", help="Ethernet delay standard deviation [ms]")
+    p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability of every WiFi and Ethernet link")
+    p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop the run after this many wall seconds")
+
+
+def cmd_netem(args: argparse.Namespace) -> int:
+    spec = RunSpec.read(args.run / "run_spec.json")
+    keys = Keys(spec.run_id)
+    if args.target == "show":
+        request: dict[str, Any] = {"target": "show"}
+    else:
+        request = {"target": args.target}
+        for name in ("delay_ms", "jitter_ms", "loss"):
+            value = getattr(args, name)
+            if value is not None:
+                request[name] = value
+        if len(request) == 1:
+            raise ConfigError("netem: give at least one of --delay, --jitter, --loss")
+    with open_session(session_config("client", connect=[spec.endpoint])) as session:
+        replies = list(session.get(keys.netem(), payload=json.dumps(request).encode(), timeout=5.0))
+    answers = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    if not answers:
+        print(f"scdmpc netem: error: no lab answered on {spec.endpoint} (is the run {spec.run_id} still going?)",
+              file=sys.stderr)
+        return 1
+    answer = answers[0]
+    if not answer.get("ok"):
+        print(f"scdmpc netem: error: {answer.get('error')}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: v for k, v in answer.items() if k != "ok"}, indent=2))
+    return 0

@@ -1,0 +1,5 @@
+import sys
+
+from lab_sim.process import main
+
+sys.exit(main())
