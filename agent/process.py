@@ -30,7 +30,7 @@ from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates
 from common.model import VehicleModel
 from common.runspec import RunSpec
-from common.transport import open_session, read_stamp, session_config, stamp_now
+from common.transport import open_session, read_stamp, reliable_publisher, session_config, stamp_now
 
 INBOX_CAPACITY = 5000
 
@@ -80,9 +80,9 @@ class AgentShell:
             k = self.keys
             state_sub = session.declare_subscriber(k.state(self.name), lambda s: self._enqueue("state", s))
             alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), lambda s: self._enqueue("alive", s))
-            self.pub_plan = session.declare_publisher(k.egress(self.id), express=True) if self.id is not None else None
-            self.pub_metrics = session.declare_publisher(k.metrics(self.name), express=True)
-            self.pub_cmd = {j: session.declare_publisher(k.command(j), express=True)
+            self.pub_plan = reliable_publisher(session, k.egress(self.id)) if self.id is not None else None
+            self.pub_metrics = reliable_publisher(session, k.metrics(self.name))
+            self.pub_cmd = {j: reliable_publisher(session, k.command(j))
                             for j in ([self.id] if self.id is not None else range(self.spec.scenario.n))}
             token = session.liveliness().declare_token(k.agent_alive(self.name))
             self._say(f"up (solvers built in {self.build_s:.2f} s), connected to {self.spec.endpoint}")
@@ -116,9 +116,15 @@ class AgentShell:
             self._tick()
 
     def _tick(self) -> None:
-        """Real time: let the protocol notice its deadline."""
+        """Let the protocol notice its deadline."""
         if self.core is not None and self.core.result is None and self.core.step >= 0 and not self._sent:
+            waiting = self.core.waiting_for
+            phase = "sync" if not self.core.sync.done else "decision"
+            rnd = self.core.sync.round if phase == "sync" else self.core.decision.round
             self._publish(self.core.advance(time.time_ns()))
+            if self.core.result is not None and self.core.result.metrics.deadline_missed:
+                self._say(f"step {self.core.step}: deadline passed while waiting for {waiting} "
+                          f"(outer {self.core.outer}, {phase} round {rnd})")
             self._maybe_finish()
 
     def _on_state(self, key: str, payload: bytes, recv_ns: int) -> None:
@@ -137,13 +143,15 @@ class AgentShell:
             self._send_results(results, msg.step)
             return
         if self.core.result is None and self.core.step >= 0 and self.core.step < msg.step:
-            self.core.abort_step("superseded")  # a newer state list arrived before this step finished
+            self._publish(self.core.abort_step("superseded"))  # a newer state list came before this step ended
             self._maybe_finish()
         cc = self.cfg.coupling
         graph = coupling_graph(msg.states[:, :2], cc.radius_m, cc.max_degree, msg.controlled_mask())
         self._subscribe(set(graph.neighbours(self.id)))  # before solving, so neighbours' messages find us
-        deadline = recv_ns + int(self.period_ns * self.cfg.controller.deadline_fraction) \
-            if self.cfg.lab.clock == "realtime" else None
+        if self.cfg.lab.clock == "realtime":
+            deadline = recv_ns + int(self.period_ns * self.cfg.controller.deadline_fraction)
+        else:  # the lab waits for us, but a lost message must not stall the fleet
+            deadline = recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)
         self._publish(self.core.begin_step(msg, deadline))
         self._maybe_finish()
 
@@ -185,7 +193,7 @@ class AgentShell:
         q = int(node)
         if q in self.core.neighbours and self.core.result is None:
             self._say(f"neighbour {q} is gone; falling back for step {self.core.step}")
-            self.core.abort_step("neighbour lost")
+            self._publish(self.core.abort_step("neighbour lost"))
             self._maybe_finish()
 
     def _publish(self, messages: list[PlanMessage]) -> None:
@@ -203,6 +211,8 @@ class AgentShell:
         metrics = replace(results[0].metrics, computation_time_ns=int(elapsed))
         self.pub_metrics.put(codec.encode(metrics), attachment=stamp_now())
         self._sent = True
+        if metrics.status != "ok":
+            self._say(f"step {step}: {metrics.status}, fallback sent")
 
     _sent = True
     _recv_ns = 0

@@ -30,7 +30,9 @@ One step, for agent i (DESIGN.md §3.3-3.5):
    previous plans were coordinated with the previous neighbours only).
 
 A deadline (real time) is checked with the ``now_ns`` given to :meth:`advance`: past it, the agent
-stops waiting and falls back. Missing messages are therefore never fatal.
+stops waiting and falls back. Missing messages are therefore never fatal. An agent that gives up a
+step (deadline, a neighbour gone) sends an abort notice; its neighbours fall back too and pass the
+notice on, so no agent of the component waits for a message that will not come.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from agent.ocp import MultiVehicleOcp, reference_guess
 from agent.sync import average, metropolis_weights, owner_weights, spread, unwrap_like
 from common.config import Config
 from common.graph import CouplingGraph, coupling_graph
-from common.messages import PHASE_DECISION, PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import PHASE_ABORT, PHASE_DECISION, PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
 from common.model import SPEED, STEER, VehicleModel
 from common.scenario import FleetReferences, ReferencePath
 
@@ -133,6 +135,7 @@ class ScdmpcAgent:
         self._prev_copies: dict[int, np.ndarray] = {}
         self.result: StepResult | None = None
         self._inbox: dict[tuple[int, int, int], dict[int, PlanMessage]] = {}
+        self._aborts: set[int] = set()  # steps for which a neighbour sent an abort notice
         self.step = -1
 
     # -- public API ------------------------------------------------------------------------
@@ -143,6 +146,7 @@ class ScdmpcAgent:
         self.result = None
         self.deadline_ns = deadline_ns
         self._inbox = {k: v for k, v in self._inbox.items() if k[0] == self.step}
+        self._aborts = {k for k in self._aborts if k >= self.step}
         states = np.asarray(states_msg.states, dtype=float)
         self.states = states
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
@@ -177,6 +181,9 @@ class ScdmpcAgent:
         """Buffer a neighbour's message (any round, any order); messages of other steps are ignored."""
         if msg.step < self.step or msg.sender not in self.neighbours and msg.step == self.step:
             return
+        if msg.phase == PHASE_ABORT:
+            self._aborts.add(msg.step)
+            return
         self._inbox.setdefault((msg.step, msg.outer, msg.phase), {})
         key = (msg.step, msg.outer, msg.phase)
         # keep every round: store by (sender, round) in a nested dict
@@ -188,6 +195,8 @@ class ScdmpcAgent:
             return []
         t0 = time.perf_counter_ns()
         out: list[PlanMessage] = []
+        if self.step in self._aborts:
+            out += self.abort_step("neighbour aborted")
         progressed = True
         while progressed and self.result is None:
             progressed = False
@@ -203,6 +212,7 @@ class ScdmpcAgent:
                     progressed = True
         if self.result is None and now_ns is not None and self.deadline_ns is not None and now_ns > self.deadline_ns:
             self._finish(apply=False, deadline_missed=True)
+            out.append(self._message(PHASE_ABORT, 0))  # neighbours still waiting for me stop waiting
         self.compute_ns += time.perf_counter_ns() - t0
         if self.result is not None:
             self._stamp_time()
@@ -277,7 +287,8 @@ class ScdmpcAgent:
     def _message(self, phase: int, rnd: int, *, consistent: bool = False, infeasible: bool = False,
                  final: bool = False) -> PlanMessage:
         ids = np.array(self.nodes, dtype=np.int64)  # also the recipients (all but me), in both phases
-        plans = np.array([self.copies[j] for j in self.nodes]) if phase == PHASE_SYNC else np.zeros((0, self.n_p + 1, 5))
+        plans = np.array([self.copies[j] for j in self.nodes]) if phase == PHASE_SYNC and hasattr(self, "copies") \
+            else np.zeros((0, self.n_p + 1, 5))
         return PlanMessage(sender=self.id, step=self.step, outer=self.outer, round=rnd, phase=phase, vehicle_ids=ids,
                            plans=plans, final=final, consistent=consistent, infeasible=infeasible)
 
@@ -375,11 +386,17 @@ class ScdmpcAgent:
                 worst = max(worst, float(np.hypot(*(theirs[:, :2] - self.copies[q][:, :2]).T).max()))
         return worst
 
-    def abort_step(self, reason: str) -> None:
-        """Give up the current step (a neighbour is gone): fall back now, report ``reason``."""
-        if self.result is None and self.step >= 0:
-            self._finish(apply=False, status=reason)
-            self._stamp_time()
+    def abort_step(self, reason: str) -> list[PlanMessage]:
+        """Give up the current step (a neighbour is gone or aborted): fall back now, report ``reason``.
+
+        Returns the abort notice for the neighbours, who then abort too: the component's plans are
+        void once one member is missing, and nobody waits for a message that will not come.
+        """
+        if self.result is not None or self.step < 0:
+            return []
+        self._finish(apply=False, status=reason)
+        self._stamp_time()
+        return [self._message(PHASE_ABORT, 0)]
 
     def _finish(self, apply: bool, deadline_missed: bool = False, status: str | None = None) -> None:
         if apply:

@@ -111,6 +111,7 @@ class SimConfig:
     duration_s: float = _f(40.0, "s", "simulated time of a run (it ends earlier once in formation)", lo=0.0)
     plant_substeps: int = _f(10, "1", "plant integration sub-steps per controller period (50 Hz at 0.2 s)", lo=1)
     command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0)
+    stop_deceleration_mps2: float = _f(3.0, "m/s^2", "braking of a vehicle whose agent is gone (emergency stop)", lo=0.01)
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
 
 
@@ -202,6 +203,8 @@ class LabConfig:
                     choices=("simulated", "realtime"))
     time_scale: float = _f(1.0, "1", "real time only: wall seconds per simulated second (2 = half speed)", lo=0.01)
     ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1)
+    step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
+                               lo=0.01)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ SCHEMA_VERSION = 1
 
 PHASE_SYNC = 0
 PHASE_DECISION = 1
+PHASE_ABORT = 2  # the sender gave up this step; receivers fall back too
 
 
 def _all_controlled() -> np.ndarray:

@@ -70,3 +70,13 @@ def read_stamp(sample: Any) -> int | None:
     if len(raw) != STAMP.size:
         return None
     return int(STAMP.unpack(raw)[0])
+
+
+def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that sends at once (express), reliably, and blocks rather than drops when congested."""
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+def reliable_put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    session.put(key, payload, express=True, congestion_control=zenoh.CongestionControl.BLOCK)

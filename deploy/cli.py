@@ -176,7 +176,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     args.overrides = [*network_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
-    summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet)
+    summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills)
     if not args.quiet:
         print_result(summary)
         net = summary["network"]

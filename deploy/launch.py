@@ -29,7 +29,7 @@ from common.errors import ConfigError, ScdmpcError
 from common.keys import Keys
 from common.runspec import RunSpec
 from common.scenario import Scenario
-from common.transport import endpoint, free_tcp_port, open_session, session_config
+from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 GRACE_S = 5.0
@@ -197,9 +197,25 @@ def _raise_interrupt(*_: Any) -> None:
     raise KeyboardInterrupt
 
 
+def parse_kill(text: str) -> tuple[int, int]:
+    """``ID@STEP`` -> (agent id, step)."""
+    try:
+        ident, step = text.split("@", 1)
+        return int(ident), int(step)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AGENT_ID@STEP, e.g. 2@25, got {text!r}") from None
+
+
 def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
-              quiet: bool = False) -> dict[str, Any]:
-    """Run a fleet to completion and return the summary (also written to out/summary.json)."""
+              quiet: bool = False, kills: list[tuple[int, int]] | None = None) -> dict[str, Any]:
+    """Run a fleet to completion and return the summary (also written to out/summary.json).
+
+    kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
+    that step.
+    """
+    for ident, _ in kills or []:
+        if controller != "scdmpc" or not 0 <= ident < scenario.n:
+            raise ConfigError(f"--kill-agent {ident}: expected an agent id 0..{scenario.n - 1} of an scdmpc fleet")
     out.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
                    cfg=cfg, scenario=scenario, out_dir=out.resolve())
@@ -228,7 +244,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
                     fleet.events.put_nowait(("progress", json.loads(sample.payload.to_bytes())))
 
             sub = session.declare_subscriber(keys.progress(), on_progress)
-            session.put(keys.control(), b"start")
+            reliable_put(session, keys.control(), b"start")
             deadline = time.monotonic() + timeout_s
             lab = fleet.procs["lab"]
             try:
@@ -242,11 +258,16 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
                         continue
                     if kind == "progress":
                         progress.show(info)
+                        for ident, step in kills or []:
+                            proc = fleet.procs[f"agent-{ident}"]
+                            if info.get("step", 0) >= step and proc.poll() is None:
+                                fleet.say(f"fault injection: killing agent {ident} (pid {proc.pid}) at step {info['step']}")
+                                proc.kill()
                 fleet.check_children()
             finally:
                 sub.undeclare()
                 if lab.poll() is None:
-                    session.put(keys.control(), b"stop")
+                    reliable_put(session, keys.control(), b"stop")
     except KeyboardInterrupt:
         interrupted = True
         error = "interrupted"
@@ -286,6 +307,8 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eth-jitter", type=float, default=None, metavar="MS", help="Ethernet delay standard deviation [ms]")
     p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability of every WiFi and Ethernet link")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop the run after this many wall seconds")
+    p.add_argument("--kill-agent", dest="kills", type=parse_kill, action="append", default=[], metavar="ID@STEP",
+                   help="fault injection: SIGKILL agent ID's process at step STEP (repeatable)")
 
 
 def cmd_netem(args: argparse.Namespace) -> int:

@@ -3,7 +3,9 @@
 A vehicle follows the input sequence of its latest valid :class:`Command` (input k holds from
 ``start_time_ns + k dt_ns``), as the CPM Lab vehicle follows a timed trajectory. When no valid
 command has arrived for ``command_timeout_s`` (or the sequence ran out), it brakes to a stop at the
-acceleration limit with the steering held. Pure: time is passed in, nothing is read or written.
+acceleration limit with the steering held. :meth:`Plant.emergency_stop` (the lab's reaction to a
+dead agent) drops the vehicle's command and brakes it at ``stop_deceleration_mps2`` at once.
+Pure: time is passed in, nothing is read or written.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from common.model import SPEED, STEER, VehicleModel
 class Plant:
     """N vehicles with states (N, 5) [x, y, yaw, speed, steering]."""
 
-    def __init__(self, model: VehicleModel, starts: np.ndarray, substep_s: float, command_timeout_s: float):
+    def __init__(self, model: VehicleModel, starts: np.ndarray, substep_s: float, command_timeout_s: float,
+                 stop_deceleration_mps2: float | None = None):
         self.model = model
         self.states = np.zeros((len(starts), 5))
         self.states[:, :3] = np.asarray(starts, dtype=float)[:, :3]
@@ -26,6 +29,13 @@ class Plant:
         self.commands: list[Command | None] = [None] * len(starts)
         self.received_ns = np.full(len(starts), -1, dtype=np.int64)
         self.stopped = np.zeros(len(starts), dtype=bool)
+        self.emergency = np.zeros(len(starts), dtype=bool)
+        self.stop_decel = stop_deceleration_mps2 or model.params.max_acceleration_mps2
+
+    def emergency_stop(self, j: int) -> None:
+        """Brake vehicle j now and ignore its commands from here on."""
+        self.emergency[j] = True
+        self.commands[j] = None
 
     @property
     def n(self) -> int:
@@ -34,7 +44,7 @@ class Plant:
     def apply(self, command: Command, now_ns: int) -> bool:
         """Accept a command for its vehicle at simulation time now_ns; returns False if rejected."""
         j = command.vehicle_id
-        if not 0 <= j < self.n or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
+        if not 0 <= j < self.n or self.emergency[j] or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
             return False
         old = self.commands[j]
         if old is not None and command.step < old.step:
@@ -55,7 +65,8 @@ class Plant:
                 self.stopped[j] = False
             else:  # no valid command: brake to a stop
                 v = self.states[j, SPEED]
-                dv = self.model.params.max_acceleration_mps2 * self.substep_s
+                decel = self.stop_decel if self.emergency[j] else self.model.params.max_acceleration_mps2
+                dv = decel * self.substep_s
                 u[j] = (max(v - dv, min(v, 0.0)), self.states[j, STEER])
                 self.stopped[j] = True
         return u

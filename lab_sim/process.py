@@ -47,7 +47,7 @@ from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
 from common.metrics import RunMetrics
 from common.model import VehicleModel
 from common.runspec import RunSpec
-from common.transport import STAMP, open_session, read_stamp, session_config
+from common.transport import STAMP, open_session, read_stamp, reliable_publisher, reliable_put, session_config
 from lab_sim.network import NetworkModel, eth_link, wifi_link
 from lab_sim.plant import Plant
 from lab_sim.recorder import McapRecorder, scene_update
@@ -97,7 +97,7 @@ class LabProcess:
         self.model = VehicleModel(self.cfg.vehicle)
         self.dt_ns = int(round(self.cfg.controller.dt_s * 1e9))
         self.plant = Plant(self.model, np.array(spec.scenario.starts), self.cfg.controller.dt_s / self.cfg.sim.plant_substeps,
-                           self.cfg.sim.command_timeout_s)
+                           self.cfg.sim.command_timeout_s, self.cfg.sim.stop_deceleration_mps2)
         self.paths = spec.scenario.paths(self.cfg)
         self.metrics = RunMetrics(self.cfg, spec.scenario, self.paths, spec.controller)
         self.network = NetworkModel(self.cfg.network)
@@ -185,7 +185,7 @@ class LabProcess:
 
     def _pub(self, key: str) -> zenoh.Publisher:
         if key not in self._pubs:
-            self._pubs[key] = self.session.declare_publisher(key, express=True)
+            self._pubs[key] = reliable_publisher(self.session, key)
         return self._pubs[key]
 
     def _wait_for_start(self) -> None:
@@ -229,7 +229,9 @@ class LabProcess:
                 if who in self.alive:
                     self.alive.discard(who)
                     self.lost.add(who)
-                    self._say(f"agent {who} is gone (liveliness token lost); its vehicle will stop")
+                    for j in (range(self.n) if who == CENTRAL else [who]):
+                        self.plant.emergency_stop(j)
+                    self._say(f"agent {who} is gone (liveliness token lost) at step {self.step}; its vehicle brakes")
             else:
                 self.alive.add(who)
                 self.ever_alive.add(who)
@@ -494,7 +496,7 @@ class LabProcess:
         self.recorder.flush()
         total = int(round(self.cfg.sim.duration_s / self.cfg.controller.dt_s))
         done = self.metrics.check_formation((step + 1) * self.cfg.controller.dt_s, self.plant.states)
-        self.session.put(self.keys.progress(), json.dumps({"step": step + 1, "total": total, "reached": done,
+        reliable_put(self.session, self.keys.progress(), json.dumps({"step": step + 1, "total": total, "reached": done,
                                                            "lost": sorted(str(x) for x in self.lost)}).encode())
         return done and self.cfg.sim.stop_at_formation
 
