@@ -136,9 +136,15 @@ class AgentShell:
             self.malformed += 1
             self._say(f"dropped a malformed state list on {key}: {exc}")
             return
+        last = self.core.step if self.core is not None else self._central_step
+        if msg.step <= last:
+            self.malformed += 1
+            self._say(f"ignored a stale or repeated state list of step {msg.step} (at step {last})")
+            return
         self._recv_ns = recv_ns
         self._sent = False
         if self.core is None:
+            self._central_step = msg.step
             results = self.central.step(msg)
             self._send_results(results, msg.step)
             return
@@ -216,6 +222,7 @@ class AgentShell:
 
     _sent = True
     _recv_ns = 0
+    _central_step = -1
 
 
 def main(argv: list[str] | None = None) -> int:

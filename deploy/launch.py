@@ -20,6 +20,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,7 @@ class Fleet:
         self.events: queue.Queue = queue.Queue(maxsize=10000)
         self.reported_exits: set[str] = set()
         self.failures: list[str] = []
+        self.memory: dict[str, dict[str, float]] = {}
 
     def say(self, text: str) -> None:
         if not self.quiet:
@@ -153,6 +155,22 @@ class Fleet:
             f.close()
         return {name: p.returncode for name, p in self.procs.items()}
 
+    def sample_memory(self) -> None:
+        """Resident memory [MB] of every running child: first sample, last sample, maximum."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                continue
+            try:
+                text = Path(f"/proc/{p.pid}/status").read_text()
+            except OSError:
+                continue
+            for line in text.splitlines():
+                if line.startswith("VmRSS:"):
+                    mb = int(line.split()[1]) / 1024
+                    rec = self.memory.setdefault(name, {"first_mb": mb, "last_mb": mb, "max_mb": mb})
+                    rec["last_mb"] = mb
+                    rec["max_mb"] = max(rec["max_mb"], mb)
+
     def processes(self) -> list[dict[str, Any]]:
         return [{"role": role, "id": ident, "pid": self.procs[name].pid, "exit_status": self.procs[name].returncode}
                 for name, (role, ident) in self.roles.items()]
@@ -226,8 +244,10 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     progress = Progress(quiet)
     interrupted = False
     error: str | None = None
-    old_handler = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # a terminated launcher still stops its fleet
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    old_handler = signal.getsignal(signal.SIGTERM) if in_main_thread else None
+    if in_main_thread:
+        signal.signal(signal.SIGTERM, _raise_interrupt)  # a terminated launcher still stops its fleet
     try:
         fleet.start_lab()
         fleet.say(f"lab started (pid {fleet.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
@@ -247,9 +267,13 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
             reliable_put(session, keys.control(), b"start")
             deadline = time.monotonic() + timeout_s
             lab = fleet.procs["lab"]
+            next_sample = 0.0
             try:
                 while lab.poll() is None:
                     fleet.check_children()
+                    if time.monotonic() >= next_sample:
+                        fleet.sample_memory()
+                        next_sample = time.monotonic() + 5.0
                     if time.monotonic() > deadline:
                         raise FleetError(f"timeout: the run did not finish within {timeout_s:.0f} s")
                     try:
@@ -277,7 +301,8 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
         if not quiet and progress.tty:
             sys.stderr.write("\n")
         statuses = fleet.shutdown()
-        signal.signal(signal.SIGTERM, old_handler)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, old_handler)
     lab_summary_path = out / "lab_summary.json"
     if not lab_summary_path.exists():
         raise FleetError(error or f"the lab wrote no summary; see {out / 'logs' / 'lab.log'}")
@@ -285,6 +310,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     summary["processes"] = fleet.processes()
     summary["process_failures"] = fleet.failures
     summary["exit_statuses"] = statuses
+    summary["memory_mb"] = fleet.memory
     if error:
         summary["error"] = error
     tmp = out / "summary.json.tmp"

@@ -56,30 +56,53 @@ INBOX_CAPACITY = 20000  # samples; beyond that new samples are dropped and count
 CENTRAL = "central"
 
 
+class DelayHistogram:
+    """Fixed-memory delay statistics: count, mean, std and percentiles from 10 us bins up to 2 s."""
+
+    BIN_MS = 0.01
+    BINS = 200_000
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        self.n = 0
+        self.total = 0.0
+        self.total_sq = 0.0
+
+    def add(self, ms: float) -> None:
+        self.counts[min(max(int(ms / self.BIN_MS), 0), self.BINS)] += 1
+        self.n += 1
+        self.total += ms
+        self.total_sq += ms * ms
+
+    def percentile(self, q: float) -> float | None:
+        if not self.n:
+            return None
+        idx = int(np.searchsorted(np.cumsum(self.counts), q / 100 * self.n))
+        return (idx + 0.5) * self.BIN_MS
+
+    def summary(self) -> dict[str, float | int | None]:
+        mean = self.total / self.n if self.n else None
+        std = math.sqrt(max(self.total_sq / self.n - mean * mean, 0.0)) if self.n else None
+        return {"count": self.n, "p50": self.percentile(50), "p99": self.percentile(99), "mean": mean, "std": std}
+
+
 @dataclass
 class NetStats:
-    """Counters and measured delays (delivery - send) per link kind."""
+    """Counters and measured delays (delivery - send) per link kind; fixed memory."""
 
     relayed: int = 0
     dropped: dict[str, int] = field(default_factory=lambda: {"eth": 0, "wifi": 0, "unmatched": 0, "inbox_full": 0})
     malformed: dict[str, int] = field(default_factory=dict)
-    delays_ms: dict[str, list[float]] = field(default_factory=lambda: {"eth": [], "wifi": []})
+    delays: dict[str, DelayHistogram] = field(default_factory=lambda: {"eth": DelayHistogram(), "wifi": DelayHistogram()})
 
     def delay(self, kind: str, ms: float) -> None:
-        d = self.delays_ms[kind]
-        if len(d) < 2_000_000:  # bounded: a 20-minute 16-vehicle run stays far below this
-            d.append(ms)
+        self.delays[kind].add(ms)
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"messages_relayed": self.relayed, "messages_dropped": dict(self.dropped),
                                "messages_malformed": dict(self.malformed)}
-        for kind, values in self.delays_ms.items():
-            arr = np.array(values) if values else np.zeros(0)
-            out[f"{kind}_delay_ms"] = {"count": int(arr.size),
-                                       "p50": float(np.percentile(arr, 50)) if arr.size else None,
-                                       "p99": float(np.percentile(arr, 99)) if arr.size else None,
-                                       "mean": float(arr.mean()) if arr.size else None,
-                                       "std": float(arr.std()) if arr.size else None}
+        for kind, hist in self.delays.items():
+            out[f"{kind}_delay_ms"] = hist.summary()
         return out
 
 

@@ -1,0 +1,107 @@
+"""Reading a run's MCAP log: the one place that opens logs (tests, info, report, replay).
+
+:func:`read_log` yields :class:`LogMessage` records with the channel's topic, encoding and
+metadata, the stamps, the raw bytes and (for msgpack channels) the decoded message or the decode
+error. A log whose writer was killed has no summary section; it is then read sequentially up to
+the last complete record and :attr:`LogInfo.truncated` says so.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
+
+from common import codec
+from common.errors import CodecError, ScdmpcError
+
+
+class LogError(ScdmpcError):
+    """The file is not a readable MCAP log of this project."""
+
+
+@dataclass
+class LogMessage:
+    topic: str
+    encoding: str
+    metadata: dict[str, str]
+    publish_ns: int
+    log_ns: int
+    data: bytes
+    message: Any = None
+    error: str | None = None
+
+    @property
+    def link(self) -> str:
+        return self.metadata.get("link", "")
+
+    def json(self) -> Any:
+        return json.loads(self.data)
+
+
+@dataclass
+class LogInfo:
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    truncated: bool = False
+    messages: int = 0
+
+
+def _records(path: Path, info: LogInfo) -> Iterator[tuple[Any, Any]]:
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head[:5] != b"\x89MCAP":
+            raise LogError(f"{path} is not an MCAP file")
+        f.seek(0)
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary")
+            for meta in reader.iter_metadata():
+                info.metadata[meta.name] = dict(meta.metadata)
+            for _schema, channel, message in reader.iter_messages(log_time_order=True):
+                yield channel, message
+            return
+        except (McapError, EOFError, ValueError, KeyError, AssertionError, OSError):
+            info.truncated = True
+        f.seek(0)
+        channels: dict[int, Any] = {}
+        try:
+            for record in NonSeekingReader(f).iter_records():  # sequential, stops at the truncation point
+                kind = type(record).__name__
+                if kind == "Channel":
+                    channels[record.id] = record
+                elif kind == "Metadata":
+                    info.metadata[record.name] = dict(record.metadata)
+                elif kind == "Message" and record.channel_id in channels:
+                    yield channels[record.channel_id], record
+        except (McapError, EOFError, ValueError, KeyError, AssertionError, OSError, Exception):
+            info.truncated = True
+
+
+def read_log(path: str | Path, decode: bool = True) -> tuple[LogInfo, list[LogMessage]]:
+    """Every message of a log (in log-time order when the log is complete)."""
+    path = Path(path)
+    if not path.exists():
+        raise LogError(f"{path} does not exist")
+    info = LogInfo(path)
+    out = []
+    for channel, message in _records(path, info):
+        rec = LogMessage(topic=channel.topic, encoding=channel.message_encoding, metadata=dict(channel.metadata),
+                         publish_ns=message.publish_time, log_ns=message.log_time, data=bytes(message.data))
+        if decode and rec.encoding == "msgpack":
+            try:
+                rec.message = codec.decode(rec.data)
+            except CodecError as exc:
+                rec.error = str(exc)
+        out.append(rec)
+    info.messages = len(out)
+    if info.truncated:
+        out.sort(key=lambda m: m.log_ns)
+    return info, out

@@ -1,0 +1,186 @@
+"""The networked fleet, with real processes on loopback: summary, MCAP content, delays, scoping, faults.
+
+Every test asserts that no process it started is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import codec
+from common.config import build_config
+from common.graph import coupling_graph
+from common.keys import Keys
+from common.messages import VehicleStates
+from common.runspec import RunSpec
+from common.scenario import formation
+from common.transport import open_session, session_config
+from deploy.inprocess import simulate
+from deploy.launch import run_fleet
+from deploy.mcaplog import read_log
+
+DECISION_KEYS = ("reached_formation", "steps", "collisions", "safety_violations", "fallbacks", "outer_iterations_max",
+                 "sync_rounds_max")
+
+
+def _assert_all_gone(summary: dict) -> None:
+    for p in summary["processes"]:
+        assert p["exit_status"] is not None
+        with pytest.raises(ProcessLookupError):
+            os.kill(p["pid"], 0)
+
+
+def _run(tmp_path: Path, n: int, seed: int, overrides: list[str], **kw) -> tuple[dict, Path]:
+    cfg = build_config({}, overrides)
+    out = tmp_path / "fleet"
+    summary = run_fleet(cfg, formation(n, seed, cfg), kw.pop("controller", "scdmpc"), out, quiet=True, **kw)
+    return summary, out
+
+
+def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path):
+    summary, out = _run(tmp_path, 3, 1, [])
+    _assert_all_gone(summary)
+    cfg = build_config({}, [])
+    ref = simulate(formation(3, 1, cfg), cfg, "scdmpc").summary
+    for key in DECISION_KEYS:
+        assert summary[key] == ref[key], key
+    assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=0.01)
+    assert summary["min_distance_m"] == pytest.approx(ref["min_distance_m"], abs=1e-6)
+    assert {p["role"] for p in summary["processes"]} == {"lab", "agent"} and len(summary["processes"]) == 4
+    assert set(ref) <= set(summary)
+
+    info, msgs = read_log(out / "run.mcap")
+    assert not info.truncated
+    run_meta = info.metadata["scdmpc.run"]
+    assert json.loads(run_meta["scenario"])["vehicles"][0]["start"] == list(formation(3, 1, cfg).starts[0])
+    for m in msgs:
+        assert {"link", "src", "dst"} <= set(m.metadata), m.topic
+        assert m.link in ("eth", "wifi", "sim", "dropped")
+        assert m.error is None, (m.topic, m.error)
+        if m.link in ("eth", "wifi"):
+            assert m.log_ns >= m.publish_ns
+    eth = [m for m in msgs if m.link == "eth"]
+    assert len(eth) == summary["network"]["messages_relayed"] > 0
+    assert any(m.topic == "/viz/scene" and m.encoding == "json" for m in msgs)
+    scene = next(m for m in msgs if m.topic == "/viz/scene").json()
+    assert len(scene["entities"]) == 3 and scene["entities"][0]["cubes"]
+
+    # scoping: every relayed plan went between two vehicles coupled in that step's graph
+    truth = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/truth")}
+    for m in eth:
+        src, dst = (int(x) for x in m.topic.rsplit("/", 2)[-2:])
+        states = truth[m.message.step]
+        g = coupling_graph(states.states[:, :2], cfg.coupling.radius_m, cfg.coupling.max_degree, states.controlled_mask())
+        assert dst in g.neighbours(src), (m.message.step, src, dst)
+
+
+def test_measured_delays_match_the_configured_delays(tmp_path):
+    summary, out = _run(tmp_path, 3, 1, ["network.eth.delay_ms=20", "network.eth.jitter_ms=4",
+                                          "network.wifi.delay_ms=10", "network.wifi.jitter_ms=2", "sim.duration_s=4"])
+    _assert_all_gone(summary)
+    _, msgs = read_log(out / "run.mcap")
+    for kind, mean, std in (("eth", 20.0, 4.0), ("wifi", 10.0, 2.0)):
+        d = np.array([(m.log_ns - m.publish_ns) / 1e6 for m in msgs if m.link == kind])
+        assert len(d) > 50
+        assert abs(np.median(d) - mean) < 1.0, (kind, np.median(d))
+        assert abs(d.std() - std) < 0.25 * std, (kind, d.std())
+    # decisions do not depend on wall-clock delays in simulated mode
+    ref, _ = _run(tmp_path / "ref", 3, 1, ["sim.duration_s=4"])
+    assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=1e-9)
+
+
+def test_loss_is_counted_and_survived_in_real_time(tmp_path):
+    summary, out = _run(tmp_path, 3, 1, ["network.eth.loss=0.1", "network.wifi.loss=0.05", "lab.clock=realtime",
+                                          "sim.duration_s=5"])
+    _assert_all_gone(summary)
+    net = summary["network"]
+    eth_total = net["messages_relayed"] + net["messages_dropped"]["eth"]
+    assert 0.06 < net["messages_dropped"]["eth"] / eth_total < 0.14
+    _, msgs = read_log(out / "run.mcap")
+    dropped = [m for m in msgs if m.link == "dropped"]
+    assert len(dropped) == sum(v for k, v in net["messages_dropped"].items() if k in ("eth", "wifi", "unmatched"))
+    assert summary["collisions"] == 0
+
+
+def test_killed_agent_does_not_take_the_fleet_down(tmp_path):
+    summary, out = _run(tmp_path, 4, 2, ["sim.duration_s=10"], kills=[(1, 10)])
+    _assert_all_gone(summary)
+    assert summary["agents_lost"] == ["1"]
+    assert len(summary["process_failures"]) == 1 and "agent-1" in summary["process_failures"][0]
+    assert summary["steps"] == 50, "the lab and the other agents kept running to the end"
+    assert summary["collisions"] == 0
+    _, msgs = read_log(out / "run.mcap")
+    truth = sorted((m.message for m in msgs if m.topic.endswith("/lab/truth")), key=lambda s: s.step)
+    lost_at = next(s.step for s in truth if not s.controlled_mask()[1])
+    stopped_at = next(s.step for s in truth if s.step >= lost_at and abs(s.states[1, 3]) < 1e-9)
+    assert (stopped_at - lost_at) * 0.2 <= 1.0, "its vehicle stops within 1 s"
+    for s in truth[lost_at:]:
+        d = np.hypot(*(s.states[:, :2] - s.states[1, :2]).T)
+        d[1] = np.inf
+        assert d.min() >= 0.24, "nobody hits the stopped vehicle"
+
+
+def test_malformed_messages_are_counted_and_dropped(tmp_path):
+    cfg = build_config({}, [])
+    out = tmp_path / "fleet"
+    result: dict = {}
+
+    def go() -> None:
+        result["summary"] = run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True)
+
+    t = threading.Thread(target=go)
+    t.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "run_spec.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        spec = RunSpec.read(out / "run_spec.json")
+        keys = Keys(spec.run_id)
+        good = codec.encode(VehicleStates(sender="x", step=0, sim_time_ns=0, states=np.zeros((3, 5))))
+        with open_session(session_config("client", connect=[spec.endpoint])) as s:
+            got_progress = threading.Event()
+            sub = s.declare_subscriber(keys.progress(), lambda _: got_progress.set())
+            assert got_progress.wait(60), "the fleet did not start"
+            for key in (keys.egress(0), keys.command(0), keys.metrics(0), keys.link(1, 0), keys.state(0), keys.control()):
+                for payload in (b"\x00garbage", good[: len(good) // 2], good):
+                    s.put(key, payload)
+            sub.undeclare()
+    finally:
+        t.join(120)
+    summary = result["summary"]
+    _assert_all_gone(summary)
+    malformed = summary["network"]["messages_malformed"]
+    for key in (keys.egress(0), keys.command(0), keys.metrics(0), keys.control()):
+        assert malformed.get(key, 0) >= 2, key
+    assert summary["reached_formation"] and summary["collisions"] == 0
+    assert "malformed" in (out / "logs" / "agent-0.log").read_text()
+
+
+def test_cmpc_runs_as_one_process_against_the_same_lab(tmp_path):
+    summary, _ = _run(tmp_path, 3, 1, [], controller="cmpc")
+    _assert_all_gone(summary)
+    assert {p["role"] for p in summary["processes"]} == {"lab", "central"}
+    cfg = build_config({}, [])
+    ref = simulate(formation(3, 1, cfg), cfg, "cmpc").summary
+    assert summary["reached_formation"] and summary["steps"] == ref["steps"]
+    assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clock", ["simulated", "realtime"])
+def test_six_vehicle_fleet_reaches_the_formation(tmp_path, clock):
+    summary, _ = _run(tmp_path, 6, 1, [f"lab.clock={clock}"])
+    _assert_all_gone(summary)
+    assert len(summary["processes"]) == 7
+    assert summary["reached_formation"] and summary["collisions"] == 0
+    if clock == "simulated":
+        cfg = build_config({}, [])
+        ref = simulate(formation(6, 1, cfg), cfg, "scdmpc").summary
+        assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=0.01)
