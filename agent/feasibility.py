@@ -42,14 +42,14 @@ def check_plans(plans: dict[int, np.ndarray], edges: list[tuple[int, int]], mode
     """
     lo, hi = model.input_lower, model.input_upper
     rate = model.input_rate_limit(cfg.dt_s)
-    rolled: dict[int, np.ndarray] = {}
-    dyn, bnd, rte = 0.0, 0.0, 0.0
-    for j, plan in plans.items():
-        inputs = plan[1:, SPEED:STEER + 1]
-        rolled[j] = model.rollout(plan[0], inputs, cfg.dt_s)
-        dyn = max(dyn, float(np.hypot(*(rolled[j][:, :2] - plan[:, :2]).T).max()))
-        bnd = max(bnd, float(np.max(np.maximum(inputs - hi, lo - inputs))))
-        rte = max(rte, float(np.max(np.abs(np.diff(plan[:, SPEED:STEER + 1], axis=0)) - rate)))
+    ids = list(plans)
+    stacked = np.array([plans[j] for j in ids])  # (M, T+1, 5)
+    inputs = stacked[:, 1:, SPEED:STEER + 1]
+    rolled_all = model.rollout_many(stacked[:, 0], inputs, cfg.dt_s)
+    rolled = dict(zip(ids, rolled_all))
+    dyn = float(np.hypot(*(rolled_all[:, :, :2] - stacked[:, :, :2]).transpose(2, 0, 1)).max()) if ids else 0.0
+    bnd = float(np.max(np.maximum(inputs - hi, lo - inputs))) if ids else 0.0
+    rte = float(np.max(np.abs(np.diff(stacked[:, :, SPEED:STEER + 1], axis=1)) - rate)) if ids else 0.0
     d_min = np.inf
     for a, b in edges:  # from the current positions on: between the samples too
         d_min = min(d_min, min_distance_between_samples(rolled[a][:, :2], rolled[b][:, :2]))

@@ -315,6 +315,8 @@ class ScdmpcAgent:
             for j, plan in zip(msg.vehicle_ids.tolist(), msg.plans):
                 if j in heard:
                     heard[j][q] = plan
+        if self.cfg.controller.sync_rule == "owner":
+            return self._owner_round(heard)
         # own vehicle: every holder of a copy of me is my neighbour, so I see the true spread
         self.consistent_own = spread([heard[self.id][q] for q in sorted(heard[self.id])]) <= self.cfg.controller.sync_tolerance
         flagged = all(msgs[q].consistent for q in self.neighbours) and self.consistent_own
@@ -332,6 +334,26 @@ class ScdmpcAgent:
         for j in self.nodes:  # every holder in S_ij is a neighbour of mine, so every weight has its copy
             self.copies[j] = average(heard[j], self._round_weights(j, ph.round), self.id)
         return [self._message(PHASE_SYNC, ph.round, consistent=self.consistent_own)]
+
+    def _owner_round(self, heard: dict[int, dict[int, np.ndarray]]) -> list[PlanMessage]:
+        """Owner rule in two message rounds, exact: no tolerance and no termination flags needed.
+
+        After round 0 every agent has every copy of its own vehicle (all holders are neighbours): it
+        sets its own copy to their mean and sends round 1, marked final. After round 1 every agent
+        adopts each neighbour's own copy. Every copy of a vehicle then *is* its owner's plan.
+        """
+        ph = self.sync
+        self.sync_rounds += 1
+        if ph.round == 0:
+            self.copies[self.id] = average(heard[self.id], owner_weights(self.graph, self.id, self.id, 1), self.id)
+            ph.round = 1
+            return [self._message(PHASE_SYNC, 1, consistent=True, final=True)]
+        for q in self.neighbours:
+            self.copies[q] = heard[q][q]
+        ph.done = True
+        self.sync_converged = True
+        self.consistent_own = True
+        return self._after_sync()
 
     def _round_weights(self, j: int, new_round: int) -> dict[int, float]:
         """Coefficients of the update that produces the copies of round ``new_round`` (see agent.sync)."""
@@ -408,7 +430,8 @@ class ScdmpcAgent:
             # only with the previous neighbours, and the graph may have changed since (measured: shifted
             # previous plans of newly coupled pairs came within 0.14 m), so the fallback brakes.
             plan = braking_plan(self.states[self.id], self.model, self.n_p, self.dt_s)
-            self._prev_copies = {}
+            # keep the last synchronized copies as warm start: a cold start after a fallback costs
+            # outer iterations, and in real time that makes the next deadline harder to meet
             fallback = True
         inconsistency = self._inconsistency() if apply and self.neighbours else 0.0
         dt_ns = int(round(self.dt_s * 1e9))

@@ -18,13 +18,14 @@ combination, so the spread of the copies of j never grows, even when some holder
 (frozen copies lie inside the convex hull): that is what makes the distributed termination safe.
 
 **Owner rule (default, ``controller.sync_rule = "owner"``).** Every holder of a copy of j is j's
-neighbour, so vehicle j's own agent hears *all* copies of j. In the first round j averages them
-with uniform weights 1/|V_j| (the exact arithmetic mean); in the second round every other holder
-adopts j's copy (weight 1 on q = j, 0 elsewhere). These are normalized weights of the same update
-form, chosen per round; the result is the same arithmetic mean the Metropolis iteration converges
-to, reached exactly (bit for bit) in two rounds instead of geometrically in ~20 (measured: mean
-14 rounds per step at 8 vehicles with Metropolis and tolerance 5e-4), which matters when every
-round costs a network latency. Metropolis stays available for comparison.
+neighbour, so vehicle j's own agent hears *all* copies of j. After the first message round j
+averages them with uniform weights 1/|V_j| (the exact arithmetic mean) and sends it; after the
+second round every other holder adopts j's copy (weight 1 on q = j, 0 elsewhere). These are
+normalized weights of the same update form, chosen per round; the result is the arithmetic mean
+the Metropolis iteration converges to, reached exactly (bit for bit) after two message rounds
+instead of geometrically (measured: mean 14 rounds per step at 8 vehicles with Metropolis and
+tolerance 5e-4), and no termination test is needed, which matters when every round costs a
+network latency. Metropolis (with the flag-based distributed termination) stays available.
 
 Angles: every copy of vehicle j starts from the same measured yaw and the OCP keeps yaw
 continuous (never wrapped), so copies are averaged as real numbers; this is the circular mean

@@ -88,10 +88,22 @@ class VehicleModel:
 
     def rollout(self, z0: np.ndarray, inputs: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
         """States (K+1, 5) reached from z0 (5,) under inputs (K, 2)."""
-        out = np.empty((len(inputs) + 1, STATE_DIM))
-        out[0] = z0
-        for k, u in enumerate(inputs):
-            out[k + 1] = self.step(out[k], u, dt_s, substeps)
+        return self.rollout_many(np.asarray(z0, dtype=float)[None], np.asarray(inputs, dtype=float)[None], dt_s,
+                                 substeps)[0]
+
+    def rollout_many(self, z0: np.ndarray, inputs: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
+        """States (M, K+1, 5) of M vehicles from z0 (M, 5) under inputs (M, K, 2), vectorized over M."""
+        m, k_steps = inputs.shape[:2]
+        out = np.empty((m, k_steps + 1, STATE_DIM))
+        out[:, 0] = z0
+        pose = np.array(z0[:, :3].T, dtype=float)  # (3, M)
+        h = dt_s / substeps
+        for k in range(k_steps):
+            u = inputs[:, k].T  # (2, M)
+            for _ in range(substeps):
+                pose = self.rk4_pose(pose, u, h)
+            out[:, k + 1, :3] = pose.T
+            out[:, k + 1, 3:] = inputs[:, k]
         return out
 
     def casadi_step(self, dt_s: float, substeps: int = 1) -> Any:

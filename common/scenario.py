@@ -71,15 +71,20 @@ class ReferencePath:
 
         Progress advances along the speed profile (midpoint rule); yaw is continuous.
         """
-        out = np.empty((steps, 4))
+        s_k = np.empty(steps)
         s = s0
-        for k in range(steps):
-            v_mid = self.speed_at(s + 0.5 * dt_s * self.speed_at(s))
-            s = min(s + dt_s * float(v_mid), self.length_m)
-            if self.length_m - s < 1e-3:
-                s = self.length_m
-            out[k, :3] = self.pose_at(s)
-            out[k, 3] = self.speed_at(s)
+        length, v_ref, two_a = self.length_m, self.speed_mps, 2 * self.decel_mps2
+        for k in range(steps):  # scalar speed profile: v(s) = min(v_ref, sqrt(2 a (L - s)))
+            v0 = min(v_ref, math.sqrt(two_a * max(length - s, 0.0)))
+            s_mid = s + 0.5 * dt_s * v0
+            v_mid = min(v_ref, math.sqrt(two_a * max(length - s_mid, 0.0)))
+            s = min(s + dt_s * v_mid, length)
+            if length - s < 1e-3:
+                s = length
+            s_k[k] = s
+        out = np.empty((steps, 4))
+        out[:, :3] = self.pose_at(s_k)
+        out[:, 3] = self.speed_at(s_k)
         return out
 
 

@@ -29,7 +29,7 @@ from common.scenario import formation
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deploy.cli import _int_list
 
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling"), help="what to measure")
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay"), help="what to measure")
     p.add_argument("--vehicles", type=_int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
     p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     p.add_argument("--cores", type=int, default=1, help="pin the benchmark to this many cores (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
+    p.add_argument("--eth-delay", type=float, default=5.0, metavar="MS", help="relay: configured Ethernet delay (default 5)")
+    p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
 
 
 def _pin(cores: int) -> str:
@@ -107,6 +109,121 @@ def bench_scaling(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def _messages_per_agent_step(n: int, cfg) -> float:
+    """Protocol messages one agent sends per step in closed loop (measured on the in-process sim)."""
+    from deploy import inprocess
+
+    counter: dict[str, int] = {}
+    original = inprocess.InProcessBus.run_step
+
+    def counting(self, msg, _orig=original):
+        before = self.messages
+        out = _orig(self, msg)
+        counter["msgs"] = counter.get("msgs", 0) + self.messages - before
+        counter["steps"] = counter.get("steps", 0) + 1
+        return out
+
+    inprocess.InProcessBus.run_step = counting  # type: ignore[method-assign]
+    try:
+        short = load_config(None, ["sim.duration_s=4"])
+        inprocess.simulate(formation(n, 1, short), short, "scdmpc")
+    finally:
+        inprocess.InProcessBus.run_step = original  # type: ignore[method-assign]
+    return counter["msgs"] / counter["steps"] / n
+
+
+def bench_relay(args: argparse.Namespace) -> list[dict]:
+    """Load the lab's Ethernet fabric at the message rate of an N-vehicle fleet and time the relay."""
+    import secrets
+    import threading
+
+    from common.codec import encode
+    from common.keys import Keys
+    from common.messages import PlanMessage
+    from common.runspec import RunSpec
+    from common.transport import (
+        endpoint,
+        free_tcp_port,
+        open_session,
+        read_stamp,
+        reliable_publisher,
+        reliable_put,
+        session_config,
+        stamp_now,
+    )
+    from deploy.launch import Fleet
+
+    rows = []
+    for n in args.vehicles or [16]:
+        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}"])
+        per_agent = _messages_per_agent_step(n, cfg)
+        rate = per_agent * n / cfg.controller.dt_s
+        out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")
+        out.mkdir(parents=True)
+        spec = RunSpec(f"bench{secrets.token_hex(3)}", endpoint(free_tcp_port()), "scdmpc", cfg, formation(n, 1, cfg),
+                       out)
+        spec.write(out / "run_spec.json")
+        keys = Keys(spec.run_id)
+        fleet = Fleet(spec, out, quiet=True)
+        added: list[float] = []
+        lock = threading.Lock()
+        delay_ns = args.eth_delay * 1e6
+        try:
+            fleet.start_lab()
+            with open_session(session_config("client", connect=[spec.endpoint])) as s:
+                fleet.wait_alive(s, [keys.lab_alive()], 30, "lab")
+                tokens = [s.liveliness().declare_token(keys.agent_alive(i)) for i in range(n)]
+
+                def on_link(sample, lock=lock, added=added, delay_ns=delay_ns) -> None:
+                    sent = read_stamp(sample)
+                    if sent is not None:
+                        with lock:
+                            added.append((time.time_ns() - sent - delay_ns) / 1e6)
+
+                sub = s.declare_subscriber(f"{keys.prefix}/eth/*/*", on_link)
+                pubs = [reliable_publisher(s, keys.egress(i)) for i in range(n)]
+                reliable_put(s, keys.control(), b"start")
+                time.sleep(0.5)
+                lab_pid = fleet.procs["lab"].pid
+                cpu0, t0 = _cpu_seconds(lab_pid), time.monotonic()
+                payloads = []
+                for i in range(n):
+                    ids = np.array(sorted({i, (i + 1) % n, (i + 2) % n, (i + 3) % n}), dtype=np.int64)
+                    payloads.append(encode(PlanMessage(sender=i, step=0, outer=0, round=0, phase=0, vehicle_ids=ids,
+                                                       plans=np.random.default_rng(i).normal(size=(len(ids), 16, 5)))))
+                period = 1.0 / rate
+                sent = 0
+                start = time.monotonic()
+                while time.monotonic() - start < args.seconds:
+                    i = sent % n
+                    pubs[i].put(payloads[i], attachment=stamp_now())
+                    sent += 1
+                    sleep = start + sent * period - time.monotonic()
+                    if sleep > 0:
+                        time.sleep(sleep)
+                time.sleep(0.5)
+                cpu1, t1 = _cpu_seconds(lab_pid), time.monotonic()
+                sub.undeclare()
+                for t in tokens:
+                    t.undeclare()
+                reliable_put(s, keys.control(), b"stop")
+        finally:
+            fleet.shutdown()
+        with lock:
+            arr = np.array(added)
+        rows.append({"vehicles": n, "msgs_per_agent_step": per_agent, "egress_per_s": rate, "sent": sent,
+                     "delivered": int(arr.size), "eth_delay_ms": args.eth_delay,
+                     "added_p50_ms": float(np.percentile(arr, 50)), "added_p99_ms": float(np.percentile(arr, 99)),
+                     "added_max_ms": float(arr.max()), "lab_cpu_share": (cpu1 - cpu0) / (t1 - t0)})
+        print(f"relay: {rows[-1]}", file=sys.stderr)
+    return rows
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _markdown(rows: list[dict]) -> str:
     keys = list(rows[0])
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
@@ -116,9 +233,10 @@ def _markdown(rows: list[dict]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    pinned = _pin(args.cores)
+    # the relay bench measures other processes (which would inherit the pinning)
+    pinned = _pin(args.cores) if args.kind != "relay" else "not pinned (lab process measured)"
     t0 = time.monotonic()
-    rows = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling}[args.kind](args)
+    rows = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay}[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")
     print(_markdown(rows))
