@@ -6,6 +6,9 @@
 * ``cmpc``: solve time of the central OCP for N vehicles in closed-loop CMPC runs.
 * ``scaling``: ``scdmpc sim`` with both controllers on the same seeds; the ratio of the maximum
   computation time CMPC / SCDMPC (the paper's Fig. 3).
+* ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
+  latency beyond the configured delay at the receiver, and the lab process's CPU share.
+* ``matrix``: the closed-loop matrix (N x seeds x both controllers), a row per N and controller.
 
 The process is pinned to one core (``--cores 1``, the default) so the solvers run as on one
 compute node. Report medians and p99; the machine is shared and noisy.
@@ -29,7 +32,7 @@ from common.scenario import formation
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deploy.cli import _int_list
 
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay"), help="what to measure")
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix"), help="what to measure")
     p.add_argument("--vehicles", type=_int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
     p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
@@ -224,19 +227,63 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _matrix_run(job: tuple) -> dict:
+    from deploy import inprocess
+
+    n, seed, controller, config, overrides = job
+    cfg = load_config(config, overrides)
+    return inprocess.simulate(formation(n, seed, cfg), cfg, controller).summary
+
+
+def bench_matrix(args: argparse.Namespace) -> list[dict]:
+    """Closed loop for every N, seed and controller; one row per N and controller (means, worst cases)."""
+    from multiprocessing import get_context
+
+    counts = args.vehicles or [2, 4, 6, 8]
+    overrides = list(args.overrides) + ([f"sim.duration_s={args.duration}"] if args.duration else [])
+    jobs = [(n, seed, c, args.config, overrides) for n in counts for seed in args.seeds for c in ("cmpc", "scdmpc")]
+    with get_context("spawn").Pool(max(1, args.cores)) as pool:
+        results = pool.map(_matrix_run, jobs)
+    rows = []
+    for n in counts:
+        for c in ("cmpc", "scdmpc"):
+            rs = [r for r in results if r["vehicles"] == n and r["controller"] == c]
+            rows.append({"vehicles": n, "controller": c, "runs": len(rs),
+                         "reached": sum(r["reached_formation"] for r in rs), "collisions": sum(r["collisions"] for r in rs),
+                         "min_distance_m": min(r["min_distance_m"] for r in rs),
+                         "path_dev_m_mean": float(np.mean([r["path_deviation_m"] for r in rs])),
+                         "speed_dev_mps_mean": float(np.mean([r["speed_deviation_mps"] for r in rs])),
+                         "max_comp_ms_max": max(r["max_computation_time_ms"] for r in rs),
+                         "p50_comp_ms_mean": float(np.mean([r["p50_computation_time_ms"] for r in rs])),
+                         "max_inconsistency_m": max(r["max_inconsistency_m"] for r in rs),
+                         "outer_max": max(r["outer_iterations_max"] for r in rs),
+                         "fallbacks": sum(r["fallbacks"] for r in rs),
+                         "safety_violations": sum(r["safety_violations"] for r in rs)})
+        cm, sc = rows[-2], rows[-1]
+        sc["path_dev_ratio_vs_cmpc"] = sc["path_dev_m_mean"] / cm["path_dev_m_mean"]
+        cm["path_dev_ratio_vs_cmpc"] = 1.0
+    return rows
+
+
 def _markdown(rows: list[dict]) -> str:
     keys = list(rows[0])
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for r in rows:
-        lines.append("| " + " | ".join(f"{r[k]:.2f}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
+        lines.append("| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
     return "\n".join(lines)
 
 
 def main(args: argparse.Namespace) -> int:
     # the relay bench measures other processes (which would inherit the pinning)
-    pinned = _pin(args.cores) if args.kind != "relay" else "not pinned (lab process measured)"
+    if args.kind == "relay":  # it measures other processes (which would inherit the pinning)
+        pinned = "not pinned (lab process measured)"
+    elif args.kind == "matrix":  # one worker process per core; timings are noisy, decisions are not
+        pinned = f"{args.cores} worker process(es)"
+    else:
+        pinned = _pin(args.cores)
     t0 = time.monotonic()
-    rows = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay}[args.kind](args)
+    kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix}
+    rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")
     print(_markdown(rows))
