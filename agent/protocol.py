@@ -161,7 +161,8 @@ class ScdmpcAgent:
         # here, because neither of the two plans it (each sees the other as an obstacle instead).
         self.edges = self.graph.subgraph_edges(self.id)
         self.diameter = self.graph.component_diameter(self.id)
-        self.weights = {j: metropolis_weights(self.graph, self.id, j) for j in self.nodes}  # sync_rule metropolis
+        if self.cfg.controller.sync_rule == "metropolis":
+            self.weights = {j: metropolis_weights(self.graph, self.id, j) for j in self.nodes}
         self.obstacles = self._obstacles(states)
         self.outer = 0
         self.solver_time_ns = 0
@@ -332,7 +333,7 @@ class ScdmpcAgent:
                     self.copies[q] = heard[q][q]
             return [self._message(PHASE_SYNC, ph.round, consistent=self.consistent_own, final=True)] + self._after_sync()
         for j in self.nodes:  # every holder in S_ij is a neighbour of mine, so every weight has its copy
-            self.copies[j] = average(heard[j], self._round_weights(j, ph.round), self.id)
+            self.copies[j] = average(heard[j], self.weights[j], self.id)
         return [self._message(PHASE_SYNC, ph.round, consistent=self.consistent_own)]
 
     def _owner_round(self, heard: dict[int, dict[int, np.ndarray]]) -> list[PlanMessage]:
@@ -354,12 +355,6 @@ class ScdmpcAgent:
         self.sync_converged = True
         self.consistent_own = True
         return self._after_sync()
-
-    def _round_weights(self, j: int, new_round: int) -> dict[int, float]:
-        """Coefficients of the update that produces the copies of round ``new_round`` (see agent.sync)."""
-        if self.cfg.controller.sync_rule == "metropolis":
-            return self.weights[j]
-        return owner_weights(self.graph, self.id, j, new_round)
 
     def _after_sync(self) -> list[PlanMessage]:
         if not self.neighbours:

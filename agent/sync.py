@@ -15,7 +15,8 @@ The matrix (a^j) is symmetric and doubly stochastic, and the holder graph is con
 contains the star around j), so the iteration converges to the *arithmetic mean* of the holders'
 initial copies: every prediction counts once, whatever the degrees. Each update is a convex
 combination, so the spread of the copies of j never grows, even when some holders have stopped
-(frozen copies lie inside the convex hull): that is what makes the distributed termination safe.
+(frozen copies lie inside the convex hull): that is what makes the distributed termination safe
+(copies that were within tol of the owner's copy when it flagged stay within 2 tol of each other).
 
 **Owner rule (default, ``controller.sync_rule = "owner"``).** Every holder of a copy of j is j's
 neighbour, so vehicle j's own agent hears *all* copies of j. After the first message round j

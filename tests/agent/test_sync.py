@@ -126,7 +126,9 @@ def test_distributed_protocol_reaches_consistency_and_one_decision(rule, graph, 
         results, _ = bus.run_step(VehicleStates(sender="lab", step=0, sim_time_ns=0, states=states))
     finally:
         protocol.coupling_graph = original
-    tol = cfg.controller.sync_tolerance
+    # owner rule: every copy is its owner's plan (exact); Metropolis: every copy of j was within tol of
+    # j's copy when j flagged, and later updates stay in the convex hull: at most 2 tol apart
+    tol = 0.0 if rule == "owner" else 2 * cfg.controller.sync_tolerance
     decisions = {r.command.fallback for r in results}
     assert len(decisions) == 1, "every agent of the (connected) graph takes the same decision"
     if not results[0].command.fallback:
