@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from common import dubins
-from common.config import Config
+from common.config import Config, read_toml
 from common.errors import ConfigError
 
 Pose = tuple[float, float, float]
@@ -231,14 +230,7 @@ def _pose(value: Any, where: str) -> Pose:
 def load_scenario(path: str | Path, cfg: Config) -> Scenario:
     """Read a scenario TOML file (``area`` optional, ``[[vehicles]]`` with ``start`` and ``goal``)."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"scenario file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"scenario file {p} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"scenario file {p} is not valid TOML: {exc}") from None
+    data = read_toml(p, "scenario file")
     unknown = set(data) - {"area", "vehicles"}
     if unknown:
         raise ConfigError(f"scenario file {p}: unknown key(s) {', '.join(sorted(unknown))}; expected area, vehicles")

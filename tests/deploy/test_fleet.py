@@ -22,6 +22,7 @@ from common.messages import VehicleStates
 from common.runspec import RunSpec
 from common.scenario import formation
 from common.transport import open_session, session_config
+from deploy.cli import main as cli_main
 from deploy.inprocess import simulate
 from deploy.launch import run_fleet
 from deploy.mcaplog import read_log
@@ -132,8 +133,8 @@ def test_killed_agent_does_not_take_the_fleet_down(tmp_path):
         assert d.min() >= 0.24, "nobody hits the stopped vehicle"
 
 
-def test_malformed_messages_are_counted_and_dropped(tmp_path):
-    cfg = build_config({}, [])
+def test_malformed_messages_are_counted_and_dropped_and_netem_changes_links(tmp_path, capsys):
+    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=20"])  # still running for netem
     out = tmp_path / "fleet"
     result: dict = {}
 
@@ -157,6 +158,9 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
                 for payload in (b"\x00garbage", good[: len(good) // 2], good):
                     s.put(key, payload)
             sub.undeclare()
+        assert cli_main(["netem", "--run", str(out), "eth", "--delay", "3", "--jitter", "0.5"]) == 0
+        assert cli_main(["netem", "--run", str(out), "eth:0->9x", "--delay", "3"]) == 2
+        assert "expected wifi, eth" in capsys.readouterr().err
     finally:
         t.join(120)
     summary = result["summary"]
@@ -166,6 +170,10 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         assert malformed.get(key, 0) >= 2, key
     assert summary["reached_formation"] and summary["collisions"] == 0
     assert "malformed" in (out / "logs" / "agent-0.log").read_text()
+    assert summary["network_config"]["eth"] == {"delay_ms": 3.0, "jitter_ms": 0.5, "loss": 0.0}
+    _, msgs = read_log(out / "run.mcap")
+    changes = [m.json() for m in msgs if m.topic == keys.netem()]
+    assert len(changes) == 1 and changes[0]["target"] == "eth" and changes[0]["settings"]["delay_ms"] == 3.0
 
 
 def test_cmpc_runs_as_one_process_against_the_same_lab(tmp_path):
