@@ -54,7 +54,8 @@ class Fleet:
         self.events: queue.Queue = queue.Queue(maxsize=10000)
         self.reported_exits: set[str] = set()
         self.failures: list[str] = []
-        self.memory: dict[str, dict[str, float]] = {}
+        self.memory: dict[str, dict[str, Any]] = {}
+        self.t0 = time.monotonic()
 
     def say(self, text: str) -> None:
         if not self.quiet:
@@ -156,7 +157,7 @@ class Fleet:
         return {name: p.returncode for name, p in self.procs.items()}
 
     def sample_memory(self) -> None:
-        """Resident memory [MB] of every running child: first sample, last sample, maximum."""
+        """Resident memory [MB] of every running child: first, last, maximum, and a series (one point a minute)."""
         for name, p in self.procs.items():
             if p.poll() is not None:
                 continue
@@ -167,9 +168,12 @@ class Fleet:
             for line in text.splitlines():
                 if line.startswith("VmRSS:"):
                     mb = int(line.split()[1]) / 1024
-                    rec = self.memory.setdefault(name, {"first_mb": mb, "last_mb": mb, "max_mb": mb})
+                    rec = self.memory.setdefault(name, {"first_mb": mb, "last_mb": mb, "max_mb": mb, "series": []})
                     rec["last_mb"] = mb
                     rec["max_mb"] = max(rec["max_mb"], mb)
+                    t = round(time.monotonic() - self.t0, 1)
+                    if not rec["series"] or t - rec["series"][-1][0] >= 60.0:
+                        rec["series"].append([t, round(mb, 2)])
 
     def processes(self) -> list[dict[str, Any]]:
         return [{"role": role, "id": ident, "pid": self.procs[name].pid, "exit_status": self.procs[name].returncode}

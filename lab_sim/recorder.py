@@ -7,8 +7,9 @@ and ``dst``. Foxglove cannot decode msgpack, so derived channels are written in 
 Schema: ``/viz/scene`` (``foxglove.SceneUpdate``: vehicles as cubes, plans as line strips) and
 ``/viz/metrics`` (per-step figures). The run's config and scenario are an MCAP metadata record.
 
-Chunks are small (64 KiB) and the file is flushed after every chunk and every step, so a log
-whose writer was killed stays readable up to its last complete chunk.
+Chunks are 256 KiB (each needs an index entry in memory until the summary is written, so smaller
+chunks cost memory in long runs) and the file is flushed after every chunk and every step, so a
+log whose writer was killed stays readable up to its last complete chunk.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class McapRecorder:
     def __init__(self, path: Path, metadata: dict[str, Any]):
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=64 * 1024, compression=CompressionType.NONE)
+        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.NONE)
         self._writer.start(profile="", library="scdmpc-fleet")
         self._lock = threading.Lock()
         self._channels: dict[tuple, int] = {}
