@@ -63,26 +63,32 @@ class StepResult:
 
 
 class SolverBank:
-    """One OCP per number of vehicles (all pairs among them coupled), built once and reused."""
+    """One OCP per (number of vehicles, number of obstacle slots), built once and reused.
+
+    A problem without obstacles nearby gets a solver without obstacle slots: parked, unused slots
+    cost 25 % of the solve time (measured: 4 vehicles, median 8.1 ms with two slots, 6.1 ms without).
+    """
 
     def __init__(self, model: VehicleModel, cfg: Config, solve_log: dict[int, list[float]] | None = None):
         self.model, self.cfg = model, cfg
         self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
-        self._ocps: dict[int, MultiVehicleOcp] = {}
+        self._ocps: dict[tuple[int, int], MultiVehicleOcp] = {}
 
-    def get(self, m: int) -> MultiVehicleOcp:
-        if m not in self._ocps:
-            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, self.cfg.controller.obstacle_slots)
+    def get(self, m: int, n_obstacles: int = 0) -> MultiVehicleOcp:
+        key = (m, min(n_obstacles, self.cfg.controller.obstacle_slots))
+        if key not in self._ocps:
+            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1])
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
-            self._ocps[m] = ocp
-        return self._ocps[m]
+            self._ocps[key] = ocp
+        return self._ocps[key]
 
     def prebuild(self, max_vehicles: int) -> float:
-        """Build the solvers for 1..max_vehicles vehicles now (start-up), returns the seconds it took."""
+        """Build every solver for 1..max_vehicles vehicles now (start-up); returns the seconds it took."""
         t0 = time.perf_counter()
         for m in range(1, max_vehicles + 1):
-            self.get(m)
+            for k in range(self.cfg.controller.obstacle_slots + 1):
+                self.get(m, k)
         return time.perf_counter() - t0
 
 
@@ -254,7 +260,7 @@ class ScdmpcAgent:
         nodes = self.nodes
         own_first = [self.id] + [j for j in nodes if j != self.id]  # slot 0 is the own vehicle (obstacles)
         order = {j: k for k, j in enumerate(own_first)}
-        ocp = self.solvers.get(len(nodes))
+        ocp = self.solvers.get(len(nodes), len(self.obstacles))
         z0 = np.array([self.states[j] for j in own_first])
         refs = np.array([self.references[j] for j in own_first])
         w = np.array([1.0 if j == self.id else self.cfg.controller.neighbour_weight for j in own_first])

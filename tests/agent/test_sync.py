@@ -101,7 +101,7 @@ class _FakeBank:
     def __init__(self, model, seed):
         self.ocp = _FakeOcp(model, np.random.default_rng(seed))
 
-    def get(self, m):
+    def get(self, m, n_obstacles=0):
         return self.ocp
 
 
