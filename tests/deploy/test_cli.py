@@ -89,3 +89,19 @@ def test_scenario_file_run(tmp_path):
     assert main(["sim", "--scenario", str(f), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["vehicles"] == 2 and summary["collisions"] == 0
+
+
+@pytest.mark.parametrize("argv", [
+    ["launch", "--vehicles", "3", "--wifi-delay", "-5"],
+    ["launch", "--vehicles", "3", "--loss", "1.5"],
+    ["launch", "--vehicles", "3", "--kill-agent", "x"],
+    ["launch", "--vehicles", "3", "--kill-agent", "7@3"],
+    ["launch", "--vehicles", "3", "--clock", "sundial"],
+    ["launch", "--vehicles", "3", "--set", "network.links.eth:0-1.delay_ms=3"],
+])
+def test_launch_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, capsys, argv):
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error" in err, err
+    assert not out.exists()
