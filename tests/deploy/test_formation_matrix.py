@@ -14,6 +14,9 @@ from deploy.inprocess import simulate
 
 SEEDS = range(1, 6)
 
+# CPU-bound for minutes: never next to the fleet tests, whose real-time and delay checks need the cores
+pytestmark = pytest.mark.xdist_group("fleet")
+
 
 @pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 4, 6, 8])
