@@ -25,6 +25,7 @@ token disappears is marked uncontrolled in the state list and stops (no command 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import json
@@ -557,6 +558,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     lab = LabProcess(spec, spec.endpoint)
     import signal
+
+    # The lab emulates the network and the vehicles: it must not be starved by the agents'
+    # computation, or its deliveries come late (measured: +1 ms median on a loaded 2-core machine).
+    # Raising the priority needs privileges; without them the lab runs at normal priority.
+    with contextlib.suppress(OSError):
+        os.nice(-10)
 
     def on_signal(signum: int, _frame: Any) -> None:
         lab.stop_requested = True
