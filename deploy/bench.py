@@ -116,23 +116,9 @@ def _messages_per_agent_step(n: int, cfg) -> float:
     """Protocol messages one agent sends per step in closed loop (measured on the in-process sim)."""
     from deploy import inprocess
 
-    counter: dict[str, int] = {}
-    original = inprocess.InProcessBus.run_step
-
-    def counting(self, msg, _orig=original):
-        before = self.messages
-        out = _orig(self, msg)
-        counter["msgs"] = counter.get("msgs", 0) + self.messages - before
-        counter["steps"] = counter.get("steps", 0) + 1
-        return out
-
-    inprocess.InProcessBus.run_step = counting  # type: ignore[method-assign]
-    try:
-        short = load_config(None, ["sim.duration_s=4"])
-        inprocess.simulate(formation(n, 1, short), short, "scdmpc")
-    finally:
-        inprocess.InProcessBus.run_step = original  # type: ignore[method-assign]
-    return counter["msgs"] / counter["steps"] / n
+    short = load_config(None, ["sim.duration_s=4"])
+    out = inprocess.simulate(formation(n, 1, short), short, "scdmpc")
+    return out.messages / out.summary["steps"] / n
 
 
 def bench_relay(args: argparse.Namespace) -> list[dict]:

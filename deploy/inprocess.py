@@ -33,6 +33,7 @@ class SimOutcome:
     summary: dict
     metrics: RunMetrics
     trajectory: np.ndarray  # (steps + 1, N, 5) ground-truth states at the control instants
+    messages: int = 0  # protocol messages the agents sent (SCDMPC)
 
 
 class InProcessBus:
@@ -120,4 +121,5 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
             progress(step + 1, n_steps)
         if metrics.check_formation((step + 1) * dt_s, plant.states) and cfg.sim.stop_at_formation:
             break
-    return SimOutcome(summary=metrics.summary(scenario.seed), metrics=metrics, trajectory=np.array(trajectory))
+    return SimOutcome(summary=metrics.summary(scenario.seed), metrics=metrics, trajectory=np.array(trajectory),
+                      messages=bus.messages if controller == "scdmpc" else 0)
