@@ -197,6 +197,12 @@ def cmd_netem(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def cmd_info(args: argparse.Namespace) -> int:
+    from deploy.info import cmd_info as run
+
+    return run(args)
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.check is not None:
         load_config(args.check)
@@ -231,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter", dest="jitter_ms", type=float, default=None, metavar="MS", help="delay std. dev. [ms]")
     p.add_argument("--loss", dest="loss", type=float, default=None, metavar="P", help="loss probability")
     p.set_defaults(func=cmd_netem)
+    p = sub.add_parser("info", help="what a run's MCAP log holds: duration, channels, links, config, scenario")
+    p.add_argument("log", type=Path, help="a run.mcap file")
+    p.set_defaults(func=cmd_info)
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

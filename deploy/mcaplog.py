@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 
 from common import codec
 from common.errors import CodecError, ScdmpcError
@@ -73,7 +74,7 @@ def _records(path: Path, info: LogInfo) -> Iterator[tuple[Any, Any]]:
         f.seek(0)
         channels: dict[int, Any] = {}
         try:
-            for record in NonSeekingReader(f).iter_records():  # sequential, stops at the truncation point
+            for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:  # stops at the cut
                 kind = type(record).__name__
                 if kind == "Channel":
                     channels[record.id] = record
@@ -81,7 +82,7 @@ def _records(path: Path, info: LogInfo) -> Iterator[tuple[Any, Any]]:
                     info.metadata[record.name] = dict(record.metadata)
                 elif kind == "Message" and record.channel_id in channels:
                     yield channels[record.channel_id], record
-        except (McapError, EOFError, ValueError, KeyError, AssertionError, OSError, Exception):
+        except Exception:  # noqa: BLE001 - any failure here means: the file ends in the middle of a record
             info.truncated = True
 
 
