@@ -14,15 +14,15 @@ pytestmark = pytest.mark.xdist_group("fleet")
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
     out = tmp_path_factory.mktemp("fleet")
-    cfg = build_config({}, ["sim.duration_s=3"])
-    run_fleet(cfg, formation(2, 1, cfg), "scdmpc", out, quiet=True)
+    cfg = build_config({}, [])
+    run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True)
     return out / "run.mcap"
 
 
 def test_info_lists_channels_links_and_the_run(log, capsys):
     assert main(["info", str(log)]) == 0
     text = capsys.readouterr().out
-    for word in ("duration:", "controller scdmpc", "2 vehicles", "link=eth", "link=wifi", "/viz/scene"):
+    for word in ("duration:", "controller scdmpc", "3 vehicles", "link=eth", "link=wifi", "/viz/scene"):
         assert word in text
 
 
