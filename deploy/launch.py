@@ -229,11 +229,12 @@ def parse_kill(text: str) -> tuple[int, int]:
 
 
 def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
-              quiet: bool = False, kills: list[tuple[int, int]] | None = None) -> dict[str, Any]:
+              quiet: bool = False, kills: list[tuple[int, int]] | None = None,
+              on_started: Any = None) -> dict[str, Any]:
     """Run a fleet to completion and return the summary (also written to out/summary.json).
 
     kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
-    that step.
+    that step. on_started: called with the :class:`Fleet` once every process is up (tests).
     """
     for ident, _ in kills or []:
         if controller != "scdmpc" or not 0 <= ident < scenario.n:
@@ -262,6 +263,8 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
             tokens = [keys.agent_alive("central")] if controller == "cmpc" else [keys.agent_alive(i) for i in range(scenario.n)]
             fleet.wait_alive(session, tokens, cfg.lab.ready_timeout_s, "agents")
             fleet.say(f"{len(names)} agent process(es) up; starting")
+            if on_started is not None:
+                on_started(fleet)
 
             def on_progress(sample: Any) -> None:
                 with contextlib.suppress(queue.Full, ValueError):

@@ -199,3 +199,35 @@ def test_six_vehicle_fleet_reaches_the_formation(tmp_path, clock):
         cfg = build_config({}, [])
         ref = simulate(formation(6, 1, cfg), cfg, "scdmpc").summary
         assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=0.01)
+
+
+def test_log_stays_readable_when_the_lab_is_killed(tmp_path):
+    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=30"])
+    out = tmp_path / "fleet"
+    started: dict = {}
+    errors: list = []
+
+    def go() -> None:
+        try:
+            run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True, on_started=lambda f: started.update(f=f))
+        except Exception as exc:  # noqa: BLE001 - the launcher must report the dead lab
+            errors.append(exc)
+
+    t = threading.Thread(target=go)
+    t.start()
+    deadline = time.monotonic() + 60
+    while (not started or not (out / "run.mcap").exists() or (out / "run.mcap").stat().st_size < 800_000) \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    fleet = started["f"]
+    lab = fleet.procs["lab"]
+    os.kill(lab.pid, 9)
+    t.join(60)
+    assert errors and "lab process exited with status -9" in str(errors[0])
+    for p in fleet.procs.values():
+        assert p.returncode is not None
+        with pytest.raises(ProcessLookupError):
+            os.kill(p.pid, 0)
+    info, msgs = read_log(out / "run.mcap")
+    assert info.truncated and len(msgs) > 100
+    assert any(m.topic.endswith("/lab/truth") for m in msgs)
