@@ -205,6 +205,7 @@ class LabConfig:
     ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1)
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
                                lo=0.01)
+    untimed_first_step: bool = _f(True, "-", "real time: start the clock once every agent has answered step 0")
 
 
 @dataclass(frozen=True)

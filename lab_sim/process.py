@@ -432,7 +432,7 @@ class LabProcess:
 
     # -- clocks -----------------------------------------------------------------------------------------
     def _sim_now_ns(self) -> int:
-        if self.cfg.lab.clock == "simulated" or not hasattr(self, "_rt_t0"):
+        if self.cfg.lab.clock == "simulated" or not getattr(self, "_rt_started", False):
             return max(self.step, 0) * self.dt_ns
         scale = self.cfg.lab.time_scale
         return int((time.time_ns() - self._rt_t0) / scale)
@@ -440,19 +440,22 @@ class LabProcess:
     def _expected(self) -> list[Any]:
         return [a for a in self.agents if a in self.alive]
 
+    def _step_answered(self, step: int) -> bool:
+        """Every live agent's command(s) and metrics for ``step`` have arrived."""
+        expected = self._expected()
+        need_cmd = set(range(self.n)) if self.central and CENTRAL in expected else {a for a in expected if a != CENTRAL}
+        return need_cmd <= self.commands_for_step.get(step, set()) and \
+            all(a in self.metrics_for_step.get(step, {}) for a in expected)
+
     def _run_simulated(self) -> None:
         n_steps = int(round(self.cfg.sim.duration_s / self.cfg.controller.dt_s))
         for step in range(n_steps):
             self.step = step
             self._publish_states()
             while not self.stop_requested:
-                expected = self._expected()
-                got_cmd = self.commands_for_step.get(step, set())
-                got_met = self.metrics_for_step.get(step, {})
-                need_cmd = set(range(self.n)) if self.central and CENTRAL in expected else {a for a in expected if a != CENTRAL}
-                if need_cmd <= got_cmd and all(a in got_met for a in expected):
+                if self._step_answered(step):
                     break
-                if not expected and self.ever_alive:
+                if not self._expected() and self.ever_alive:
                     break  # every agent is gone: the vehicles stop by themselves
                 self._pump(time.time_ns() + 20_000_000)
             if self.stop_requested:
@@ -467,10 +470,21 @@ class LabProcess:
         n_steps = int(round(self.cfg.sim.duration_s / self.cfg.controller.dt_s))
         self._rt_t0 = time.time_ns() + 50_000_000
         self._pump(self._rt_t0)
+        if self.cfg.lab.untimed_first_step:
+            # the clock starts once every agent has answered step 0 (first solves from rest are the
+            # slowest), like an experiment that starts when every controller is ready
+            self.step = 0
+            self._publish_states()
+            limit = time.monotonic() + self.cfg.lab.ready_timeout_s
+            while not self.stop_requested and time.monotonic() < limit and not self._step_answered(0):
+                self._pump(time.time_ns() + 20_000_000)
+            self._rt_t0 = time.time_ns()
+        self._rt_started = True
         for step in range(n_steps):
             self.step = step
             start = self._rt_t0 + step * period_wall
-            self._publish_states()
+            if step > 0 or not self.cfg.lab.untimed_first_step:
+                self._publish_states()
             substates = []
             for s in range(self.cfg.sim.plant_substeps):
                 self._pump(start + (s + 1) * sub_wall)
