@@ -154,7 +154,7 @@ class AgentShell:
         cc = self.cfg.coupling
         graph = coupling_graph(msg.states[:, :2], cc.radius_m, cc.max_degree, msg.controlled_mask())
         self._subscribe(set(graph.neighbours(self.id)))  # before solving, so neighbours' messages find us
-        if self.cfg.lab.clock == "realtime":
+        if self.cfg.lab.clock == "realtime" and (msg.step > 0 or not self.cfg.lab.untimed_first_step):
             deadline = recv_ns + int(self.period_ns * self.cfg.controller.deadline_fraction)
         else:  # the lab waits for us, but a lost message must not stall the fleet
             deadline = recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)
