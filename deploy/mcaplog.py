@@ -66,6 +66,10 @@ def _records(path: Path, info: LogInfo) -> Iterator[tuple[Any, Any]]:
                 raise McapError("no summary")
             for meta in reader.iter_metadata():
                 info.metadata[meta.name] = dict(meta.metadata)
+            if not info.metadata:  # unindexed log: the recorder writes its metadata before any message
+                _scan_leading_metadata(f, info)
+                f.seek(0)
+                reader = make_reader(f)
             for _schema, channel, message in reader.iter_messages(log_time_order=True):
                 yield channel, message
             return
@@ -84,6 +88,19 @@ def _records(path: Path, info: LogInfo) -> Iterator[tuple[Any, Any]]:
                     yield channels[record.channel_id], record
         except Exception:  # noqa: BLE001 - any failure here means: the file ends in the middle of a record
             info.truncated = True
+
+
+def _scan_leading_metadata(f: Any, info: LogInfo) -> None:
+    f.seek(0)
+    try:
+        for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+            kind = type(record).__name__
+            if kind == "Metadata":
+                info.metadata[record.name] = dict(record.metadata)
+            elif kind == "Message":
+                return
+    except Exception:  # noqa: BLE001 - a damaged head: no metadata
+        return
 
 
 def read_log(path: str | Path, decode: bool = True) -> tuple[LogInfo, list[LogMessage]]:
