@@ -174,13 +174,14 @@ class AgentShell:
     def _on_plan(self, key: str, payload: bytes) -> None:
         try:
             msg = codec.decode(payload, PlanMessage)
-            src = int(key.rsplit("/", 2)[-2])
+            ends = self.keys.link_ends(key)
+            src = ends[0] if ends else None
             if msg.sender != src:
                 raise CodecError(f"sender {msg.sender} on the link of {src}")
             if msg.plans.ndim != 3 or (msg.phase == 0 and msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)) \
                     or (msg.phase == 0 and len(msg.plans) != len(msg.vehicle_ids)):
                 raise CodecError(f"plans of shape {msg.plans.shape} for {len(msg.vehicle_ids)} vehicles")
-        except (CodecError, ValueError) as exc:
+        except CodecError as exc:
             self.malformed += 1
             if self.malformed <= 3:
                 self._say(f"dropped a malformed message on {key}: {exc}")

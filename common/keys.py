@@ -92,13 +92,13 @@ class Keys:
 
     def agent_of(self, key: str) -> int | None:
         """The agent id in ``P/agent/<i>/...`` or ``P/alive/agent/<i>`` keys, else None."""
+        node = self.node_of(key)
+        return int(node) if node is not None and node.isdigit() else None
+
+    def link_ends(self, key: str) -> tuple[int, int] | None:
+        """(src, dst) of a ``P/eth/<src>/<dst>`` key, else None."""
         rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
         parts = rest.split("/")
-        try:
-            if len(parts) >= 2 and parts[0] == "agent":
-                return int(parts[1])
-            if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
-                return int(parts[2])
-        except ValueError:
-            return None
+        if len(parts) == 3 and parts[0] == "eth" and parts[1].isdigit() and parts[2].isdigit():
+            return int(parts[1]), int(parts[2])
         return None

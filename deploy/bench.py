@@ -112,7 +112,7 @@ def bench_scaling(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _messages_per_agent_step(n: int, cfg) -> float:
+def _messages_per_agent_step(n: int) -> float:
     """Protocol messages one agent sends per step in closed loop (measured on the in-process sim)."""
     from deploy import inprocess
 
@@ -145,7 +145,7 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
     rows = []
     for n in args.vehicles or [16]:
         cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}"])
-        per_agent = _messages_per_agent_step(n, cfg)
+        per_agent = _messages_per_agent_step(n)
         rate = per_agent * n / cfg.controller.dt_s
         out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")
         out.mkdir(parents=True)

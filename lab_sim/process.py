@@ -156,6 +156,11 @@ class LabProcess:
         except queue.Full:
             self.stats.dropped["inbox_full"] += 1
 
+    def _dropped(self, topic: str, payload: bytes, cause: str, src: str, dst: str, sent: int, now: int) -> None:
+        """Count a message the emulation dropped and record it apart (channel metadata link: dropped)."""
+        self.stats.dropped[cause] += 1
+        self.recorder.write(topic, payload, link="dropped", kind=cause, src=src, dst=dst, publish_ns=sent, log_ns=now)
+
     def _malformed(self, key: str, why: str) -> None:
         self.stats.malformed[key] = self.stats.malformed.get(key, 0) + 1
         if self.stats.malformed[key] <= 3:
@@ -304,9 +309,7 @@ class LabProcess:
             delay = self.network.draw(link)
             topic = self.keys.link(src, dst)
             if delay is None:
-                self.stats.dropped["eth"] += 1
-                self.recorder.write(topic, payload, link="dropped", kind="eth", src=f"agent/{src}", dst=f"agent/{dst}",
-                                    publish_ns=sent, log_ns=recv)
+                self._dropped(topic, payload, "eth", f"agent/{src}", f"agent/{dst}", sent, recv)
                 continue
             self._schedule(max(sent + delay, recv), "deliver_link", src, dst, payload, sent)
 
@@ -318,9 +321,7 @@ class LabProcess:
             if now - sent < self.dt_ns * max(self.cfg.lab.time_scale, 1.0):
                 self._schedule(now + 500_000, "deliver_link", src, dst, payload, sent)  # receiver not subscribed yet
             else:
-                self.stats.dropped["unmatched"] += 1
-                self.recorder.write(topic, payload, link="dropped", kind="unmatched", src=f"agent/{src}",
-                                    dst=f"agent/{dst}", publish_ns=sent, log_ns=now)
+                self._dropped(topic, payload, "unmatched", f"agent/{src}", f"agent/{dst}", sent, now)
             return
         pub.put(payload, attachment=STAMP.pack(sent))
         self.stats.relayed += 1
@@ -338,9 +339,7 @@ class LabProcess:
             return self._malformed(key, f"command for vehicle {cmd.vehicle_id} on the key of {vid}")
         delay = self.network.draw(wifi_link(vid))
         if delay is None:
-            self.stats.dropped["wifi"] += 1
-            self.recorder.write(key, payload, link="dropped", kind="wifi", src=self._node(cmd.sender), dst=f"vehicle/{vid}",
-                                publish_ns=sent, log_ns=recv)
+            self._dropped(key, payload, "wifi", self._node(cmd.sender), f"vehicle/{vid}", sent, recv)
             return
         self._schedule(max(sent + delay, recv), "deliver_command", key, payload, cmd, sent)
 
@@ -386,9 +385,7 @@ class LabProcess:
             delay = self.network.draw(link)
             key = self.keys.state(who)
             if delay is None:
-                self.stats.dropped["wifi"] += 1
-                self.recorder.write(key, payload, link="dropped", kind="wifi", src="lab", dst=self._node(-1 if who == CENTRAL else who),
-                                    publish_ns=now, log_ns=now)
+                self._dropped(key, payload, "wifi", "lab", self._node(-1 if who == CENTRAL else who), now, now)
                 continue
             self._schedule(now + delay, "deliver_state", key, payload, now, who)
 

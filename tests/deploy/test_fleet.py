@@ -77,8 +77,9 @@ def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path)
 
     # scoping: every relayed plan went between two vehicles coupled in that step's graph
     truth = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/truth")}
+    keys = Keys(run_meta["run_id"])
     for m in eth:
-        src, dst = (int(x) for x in m.topic.rsplit("/", 2)[-2:])
+        src, dst = keys.link_ends(m.topic)
         states = truth[m.message.step]
         g = coupling_graph(states.states[:, :2], cfg.coupling.radius_m, cfg.coupling.max_degree, states.controlled_mask())
         assert dst in g.neighbours(src), (m.message.step, src, dst)
