@@ -16,6 +16,7 @@ key                                    what
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
 ``P/lab/progress``                     lab -> launcher: progress (JSON)
 ``P/lab/truth``                        recorder only: ground-truth vehicle states
+``P/lab/step``                         recorder only: the lab's record of each step (StepRecord)
 =====================================  =========================================================
 """
 
@@ -79,6 +80,9 @@ class Keys:
 
     def truth(self) -> str:
         return f"{self.prefix}/lab/truth"
+
+    def step_record(self) -> str:
+        return f"{self.prefix}/lab/step"
 
     def node_of(self, key: str) -> str | None:
         """The node name in ``P/agent/<node>/...`` or ``P/alive/agent/<node>`` (an id or ``central``)."""

@@ -112,4 +112,33 @@ class AgentMetrics:
     schema: int = SCHEMA_VERSION
 
 
-MESSAGE_TYPES: dict[str, type] = {cls.__name__: cls for cls in (VehicleStates, PlanMessage, Command, AgentMetrics)}
+@dataclass(frozen=True)
+class StepRecord:
+    """The lab's account of one control step, logged on ``P/lab/step`` (never sent to agents).
+
+    ``scdmpc report`` recomputes the run's figures from these and the recorded AgentMetrics alone.
+    states (N, 5) at the step's start (what the metrics measure); substates (S, N, 5) the plant at
+    its sub-steps during the step; end_states (N, 5) after it; plans (N, N_p + 1, 5) the plans in
+    force (a vehicle without one: its start state repeated); counted: the senders whose
+    AgentMetrics of this step counted (-1 the central controller); deadline_missed: real time, an
+    answer came late; inbox_full: messages the lab could not take so far (cumulative); lost: the
+    agents whose liveliness token has gone (-1 the central controller).
+    """
+
+    sender: str
+    step: int
+    sim_time_ns: int
+    states: np.ndarray
+    substates: np.ndarray
+    end_states: np.ndarray
+    plans: np.ndarray
+    counted: tuple[int, ...]
+    deadline_missed: bool
+    inbox_full: int
+    lost: tuple[int, ...] = field(default_factory=tuple)
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
+MESSAGE_TYPES: dict[str, type] = {cls.__name__: cls for cls in (VehicleStates, PlanMessage, Command, AgentMetrics,
+                                                                 StepRecord)}

@@ -95,8 +95,12 @@ class RunMetrics:
         self.solver_failures += sum(m.solver_failures for m in agent_metrics)
         self.per_step.append({"step": step, "t_s": t_s, "compute_ms": self.step_compute_ms[-1],
                               "path_dev_m": [round(float(path.distance_to(states[j, :2])), 6) for j, path in enumerate(self.paths)],
+                              "speed_dev_mps": [round(abs(float(states[j, SPEED] - path.speed_at(progress[j]))), 6)
+                                                for j, path in enumerate(self.paths)],
                               "sync_rounds": self.sync_rounds[-1], "outer": self.outer_iterations[-1],
-                              "inconsistency_m": self.inconsistency[-1]})
+                              "inconsistency_m": self.inconsistency[-1],
+                              "fallbacks": int(sum(m.fallback for m in agent_metrics)),
+                              "statuses": sorted({m.status for m in agent_metrics})})
 
     def check_formation(self, t_s: float, states: np.ndarray) -> bool:
         reached = bool(self.at_goal(states).all())

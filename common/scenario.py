@@ -165,13 +165,38 @@ def formation_goals(n: int, cfg: Config) -> list[Pose]:
     rows = math.ceil(n / per_row)
     goals: list[Pose] = []
     left = n
+    spacing = 0.0
     for r in range(rows):
         m = math.ceil(left / (rows - r))
-        spacing = min(sc.goal_spacing_m, width / (m - 1)) if m > 1 else 0.0
-        x0 = sc.area_m[0] / 2 - spacing * (m - 1) / 2
-        goals += [(x0 + spacing * k, sc.goal_y_m - 0.5 * r, math.pi / 2) for k in range(m)]
+        if r == 0:
+            spacing = min(sc.goal_spacing_m, width / (m - 1 + (0.5 if rows > 1 else 0.0))) if m > 1 else 0.0
+            x0 = sc.area_m[0] / 2 - spacing * (m - 1 + (0.5 if rows > 1 else 0.0)) / 2
+        # rows below the first are shifted by half a spacing, so that a vehicle bound for a row above
+        # drives through a gap instead of through a goal of the rows below
+        shift = spacing / 2 if r % 2 else 0.0
+        goals += [(x0 + shift + spacing * k, sc.goal_y_m - 0.5 * r, math.pi / 2) for k in range(m)]
         left -= m
     return goals
+
+
+def assign_goals(starts: list[Pose], goals: list[Pose]) -> list[Pose]:
+    """Goal per start: the starts nearest the formation take its far (top) row, left to right by x.
+
+    The vehicles with the shortest way take the row that the others must pass, so they tend to be
+    parked before the others arrive below them; within a row, the x order avoids crossings.
+    """
+    n = len(starts)
+    rows = sorted({g[1] for g in goals}, reverse=True)
+    by_height = sorted(range(n), key=lambda k: (-starts[k][1], starts[k][0]))
+    assigned: list[Pose] = [goals[0]] * n
+    taken = 0
+    for y in rows:
+        row_goals = sorted((g for g in goals if g[1] == y), key=lambda g: g[0])
+        group = sorted(by_height[taken:taken + len(row_goals)], key=lambda k: starts[k][0])
+        for vi, g in zip(group, row_goals):
+            assigned[vi] = g
+        taken += len(row_goals)
+    return assigned
 
 
 def _inside(points: np.ndarray, area: tuple[float, float], margin: float) -> bool:
@@ -203,12 +228,8 @@ def formation(n: int, seed: int, cfg: Config) -> Scenario:
     starts: list[Pose] = []
     for _ in range(n):
         starts.append(draw(starts))
-    goal_order = sorted(range(n), key=lambda k: (goals[k][0], -goals[k][1]))
     for _attempt in range(2000):
-        order = sorted(range(n), key=lambda k: starts[k][0])
-        assigned: list[Pose] = [goals[0]] * n
-        for vi, gi in zip(order, goal_order):
-            assigned[vi] = goals[gi]
+        assigned = assign_goals(starts, goals)
         bad = [k for k in range(n) if not _inside(_make_path(starts[k], assigned[k], sc.approach_m, cfg).points,
                                                       sc.area_m, sc.path_margin_m)]
         if not bad:

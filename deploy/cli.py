@@ -240,6 +240,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="what a run's MCAP log holds: duration, channels, links, config, scenario")
     p.add_argument("log", type=Path, help="a run.mcap file")
     p.set_defaults(func=cmd_info)
+    p = sub.add_parser("experiment", help="a grid of runs (controllers x vehicles x seeds x delays): results.csv, table.md, figures")
+    from deploy import experiment
+
+    experiment.add_arguments(p)
+    p.set_defaults(func=experiment.cmd_experiment)
+    p = sub.add_parser("report", help="recompute a run's summary from its MCAP log; figures and an HTML page")
+    from deploy import report
+
+    report.add_arguments(p)
+    p.set_defaults(func=report.cmd_report)
+    p = sub.add_parser("rerun", help="re-execute one agent offline on its recorded inputs and compare with the log")
+    from deploy import rerun
+
+    rerun.add_arguments(p)
+    p.set_defaults(func=rerun.cmd_rerun)
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

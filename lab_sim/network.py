@@ -13,7 +13,8 @@ link name, so a run's network is reproducible. Settings can change at run time
 from __future__ import annotations
 
 import hashlib
-from dataclasses import replace
+import math
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -74,3 +75,53 @@ class NetworkModel:
         new = LinkSettings.parse(settings, target, self.settings(target))
         self._overrides[target] = new
         return f"{target}: {new}"
+
+
+class DelayHistogram:
+    """Fixed-memory delay statistics: count, mean, std and percentiles from 10 us bins up to 2 s."""
+
+    BIN_MS = 0.01
+    BINS = 200_000
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        self.n = 0
+        self.total = 0.0
+        self.total_sq = 0.0
+
+    def add(self, ms: float) -> None:
+        self.counts[min(max(int(ms / self.BIN_MS), 0), self.BINS)] += 1
+        self.n += 1
+        self.total += ms
+        self.total_sq += ms * ms
+
+    def percentile(self, q: float) -> float | None:
+        if not self.n:
+            return None
+        idx = int(np.searchsorted(np.cumsum(self.counts), q / 100 * self.n))
+        return (idx + 0.5) * self.BIN_MS
+
+    def summary(self) -> dict[str, float | int | None]:
+        mean = self.total / self.n if self.n else None
+        std = math.sqrt(max(self.total_sq / self.n - mean * mean, 0.0)) if self.n else None
+        return {"count": self.n, "p50": self.percentile(50), "p99": self.percentile(99), "mean": mean, "std": std}
+
+
+@dataclass
+class NetStats:
+    """Counters and measured delays (delivery - send) per link kind; fixed memory."""
+
+    relayed: int = 0
+    dropped: dict[str, int] = field(default_factory=lambda: {"eth": 0, "wifi": 0, "unmatched": 0, "inbox_full": 0})
+    malformed: dict[str, int] = field(default_factory=dict)
+    delays: dict[str, DelayHistogram] = field(default_factory=lambda: {"eth": DelayHistogram(), "wifi": DelayHistogram()})
+
+    def delay(self, kind: str, ms: float) -> None:
+        self.delays[kind].add(ms)
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"messages_relayed": self.relayed, "messages_dropped": dict(self.dropped),
+                               "messages_malformed": dict(self.malformed)}
+        for kind, hist in self.delays.items():
+            out[f"{kind}_delay_ms"] = hist.summary()
+        return out

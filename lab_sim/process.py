@@ -35,7 +35,6 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -44,67 +43,17 @@ import zenoh
 from common import codec
 from common.errors import CodecError, ConfigError
 from common.keys import Keys
-from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import AgentMetrics, Command, PlanMessage, StepRecord, VehicleStates
 from common.metrics import RunMetrics
 from common.model import VehicleModel
 from common.runspec import RunSpec
 from common.transport import STAMP, open_session, read_stamp, reliable_publisher, reliable_put, session_config
-from lab_sim.network import NetworkModel, eth_link, wifi_link
+from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
 from lab_sim.plant import Plant
 from lab_sim.recorder import McapRecorder, scene_update
 
 INBOX_CAPACITY = 20000  # samples; beyond that new samples are dropped and counted (never unbounded)
 CENTRAL = "central"
-
-
-class DelayHistogram:
-    """Fixed-memory delay statistics: count, mean, std and percentiles from 10 us bins up to 2 s."""
-
-    BIN_MS = 0.01
-    BINS = 200_000
-
-    def __init__(self) -> None:
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
-        self.n = 0
-        self.total = 0.0
-        self.total_sq = 0.0
-
-    def add(self, ms: float) -> None:
-        self.counts[min(max(int(ms / self.BIN_MS), 0), self.BINS)] += 1
-        self.n += 1
-        self.total += ms
-        self.total_sq += ms * ms
-
-    def percentile(self, q: float) -> float | None:
-        if not self.n:
-            return None
-        idx = int(np.searchsorted(np.cumsum(self.counts), q / 100 * self.n))
-        return (idx + 0.5) * self.BIN_MS
-
-    def summary(self) -> dict[str, float | int | None]:
-        mean = self.total / self.n if self.n else None
-        std = math.sqrt(max(self.total_sq / self.n - mean * mean, 0.0)) if self.n else None
-        return {"count": self.n, "p50": self.percentile(50), "p99": self.percentile(99), "mean": mean, "std": std}
-
-
-@dataclass
-class NetStats:
-    """Counters and measured delays (delivery - send) per link kind; fixed memory."""
-
-    relayed: int = 0
-    dropped: dict[str, int] = field(default_factory=lambda: {"eth": 0, "wifi": 0, "unmatched": 0, "inbox_full": 0})
-    malformed: dict[str, int] = field(default_factory=dict)
-    delays: dict[str, DelayHistogram] = field(default_factory=lambda: {"eth": DelayHistogram(), "wifi": DelayHistogram()})
-
-    def delay(self, kind: str, ms: float) -> None:
-        self.delays[kind].add(ms)
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"messages_relayed": self.relayed, "messages_dropped": dict(self.dropped),
-                               "messages_malformed": dict(self.malformed)}
-        for kind, hist in self.delays.items():
-            out[f"{kind}_delay_ms"] = hist.summary()
-        return out
 
 
 class LabProcess:
@@ -161,8 +110,12 @@ class LabProcess:
         self.stats.dropped[cause] += 1
         self.recorder.write(topic, payload, link="dropped", kind=cause, src=src, dst=dst, publish_ns=sent, log_ns=now)
 
-    def _malformed(self, key: str, why: str) -> None:
+    def _malformed(self, key: str, why: str, payload: bytes, sent: int | None = None, recv: int | None = None) -> None:
+        """Count and record (link ``dropped``, kind ``malformed``) a message that failed validation."""
         self.stats.malformed[key] = self.stats.malformed.get(key, 0) + 1
+        now = time.time_ns()
+        self.recorder.write(key, payload, link="dropped", kind="malformed", src="?", dst="lab",
+                            publish_ns=sent if sent is not None else now, log_ns=recv if recv is not None else now)
         if self.stats.malformed[key] <= 3:
             self._say(f"dropped a malformed message on {key}: {why}")
 
@@ -272,7 +225,7 @@ class LabProcess:
             elif text == "stop":
                 self.stop_requested = True
             else:
-                self._malformed(key, f"unknown control {text[:40]!r}")
+                self._malformed(key, f"unknown control {text[:40]!r}", payload, recv_ns, recv_ns)
             return
         sent = sent_ns if sent_ns is not None else recv_ns
         if kind == "plan":
@@ -299,9 +252,9 @@ class LabProcess:
         try:
             msg = codec.decode(payload, PlanMessage)
         except CodecError as exc:
-            return self._malformed(key, str(exc))
+            return self._malformed(key, str(exc), payload, sent, recv)
         if src is None or msg.sender != src or not 0 <= src < self.n or self.central:
-            return self._malformed(key, f"sender {msg.sender} on the key of {src}")
+            return self._malformed(key, f"sender {msg.sender} on the key of {src}", payload, sent, recv)
         for dst in msg.vehicle_ids.tolist():
             if dst == src or not 0 <= dst < self.n:
                 continue
@@ -334,9 +287,9 @@ class LabProcess:
         try:
             cmd = codec.decode(payload, Command)
         except CodecError as exc:
-            return self._malformed(key, str(exc))
+            return self._malformed(key, str(exc), payload, sent, recv)
         if vid is None or cmd.vehicle_id != vid or not 0 <= vid < self.n or cmd.inputs.ndim != 2:
-            return self._malformed(key, f"command for vehicle {cmd.vehicle_id} on the key of {vid}")
+            return self._malformed(key, f"command for vehicle {cmd.vehicle_id} on the key of {vid}", payload, sent, recv)
         delay = self.network.draw(wifi_link(vid))
         if delay is None:
             self._dropped(key, payload, "wifi", self._node(cmd.sender), f"vehicle/{vid}", sent, recv)
@@ -363,9 +316,9 @@ class LabProcess:
         try:
             m = codec.decode(payload, AgentMetrics)
         except CodecError as exc:
-            return self._malformed(key, str(exc))
+            return self._malformed(key, str(exc), payload, sent, recv)
         if who is None or (who != CENTRAL and m.sender != who):
-            return self._malformed(key, f"metrics of {m.sender} on the key of {who}")
+            return self._malformed(key, f"metrics of {m.sender} on the key of {who}", payload, sent, recv)
         if m.step >= self.step:  # a late one (real time) is only recorded
             self.metrics_for_step.setdefault(m.step, {})[who] = m
         self.recorder.write(key, payload, link="sim", src=self._node(m.sender), dst="lab", publish_ns=sent, log_ns=recv)
@@ -446,18 +399,27 @@ class LabProcess:
 
     def _run_simulated(self) -> None:
         n_steps = int(round(self.cfg.sim.duration_s / self.cfg.controller.dt_s))
+        # an agent falls back after step_timeout_s; if its state list or command was lost on an emulated
+        # link, nobody will answer: after twice that the step goes on without it (counted as a deadline miss)
+        wait_s = 2 * self.cfg.lab.step_timeout_s
         for step in range(n_steps):
             self.step = step
             self._publish_states()
+            limit = time.monotonic() + wait_s
+            late = False
             while not self.stop_requested:
                 if self._step_answered(step):
                     break
                 if not self._expected() and self.ever_alive:
                     break  # every agent is gone: the vehicles stop by themselves
+                if time.monotonic() > limit:
+                    late = True
+                    self._say(f"step {step}: no complete answer within {wait_s:g} s (a lost message?); going on")
+                    break
                 self._pump(time.time_ns() + 20_000_000)
             if self.stop_requested:
                 break
-            if self._finish_step(step, self.plant.advance(step * self.dt_ns, self.dt_ns)):
+            if self._finish_step(step, self.plant.advance(step * self.dt_ns, self.dt_ns), deadline_missed=late):
                 break
 
     def _run_realtime(self) -> None:
@@ -504,17 +466,25 @@ class LabProcess:
             agent_metrics = [AgentMetrics(sender=-2, step=step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
                                           outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
                                           inconsistency_m=0.0, status="no agent")]
+        counted = tuple(-1 if m.sender < 0 else m.sender for m in agent_metrics if m.sender != -2)
         if deadline_missed:
             agent_metrics = [*agent_metrics[:-1], _with_deadline(agent_metrics[-1])]
         plans = [p if p is not None else np.repeat(before[k:k + 1], self.cfg.controller.horizon_steps + 1, axis=0)
                  for k, p in enumerate(self.plans)]
+        now = time.time_ns()
+        record = StepRecord(sender="lab", step=step, sim_time_ns=step * self.dt_ns, states=before,
+                            substates=np.array(substates).reshape(len(substates), self.n, 5),
+                            end_states=self.plant.states.copy(), plans=np.array(plans), counted=counted,
+                            deadline_missed=bool(deadline_missed), inbox_full=self.stats.dropped["inbox_full"],
+                            lost=tuple(sorted(-1 if x == CENTRAL else int(x) for x in self.lost)))
+        self.recorder.write(self.keys.step_record(), codec.encode(record), link="sim", src="lab", dst="recorder",
+                            publish_ns=now, log_ns=now)
         self.metrics.record_step(step, step * self.cfg.controller.dt_s, before, substates, plans, agent_metrics,
                                  max(m.computation_time_ns for m in agent_metrics) * 1e-6)
         for k in [k for k in self.commands_for_step if k <= step]:
             del self.commands_for_step[k]
         for k in [k for k in self.metrics_for_step if k <= step]:
             del self.metrics_for_step[k]
-        now = time.time_ns()
         self.recorder.write_json("/viz/scene", scene_update(self.plant.states, [p[:, :2] if p is not None else None
                                                                               for p in self.plans], now,
                                                             self.cfg.vehicle.length_m, self.cfg.vehicle.width_m),

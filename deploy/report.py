@@ -1,0 +1,402 @@
+"""``scdmpc report LOG --out DIR``: the run's summary and figures, from its MCAP log alone.
+
+The lab logs, per control step, a :class:`common.messages.StepRecord` (the states at the step's
+start, the plant's sub-step states, the plans in force, which agents' metrics counted, whether the
+step missed its deadline) next to every message it delivered or dropped. The report feeds those to
+the same :class:`common.metrics.RunMetrics` the lab used, rebuilds the network statistics from
+the send and delivery stamps of the recorded messages, applies the recorded netem changes, and so
+recomputes every key the lab wrote into the run's summary. Keys that only the launcher knows
+(``processes``, ``exit_statuses``, ``memory_mb``, ``process_failures``: operating-system facts about
+the processes) are not in the log and are listed as such.
+
+A truncated log (the lab was killed) gives a partial summary of the steps it holds, marked
+``log_truncated``; a log without step records (older recorder) or with messages of a newer schema
+is refused or reported with what is missing, never with a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import html
+import json
+import math
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import Config, build_config
+from common.errors import ConfigError
+from common.keys import Keys
+from common.messages import SCHEMA_VERSION, AgentMetrics, StepRecord
+from common.metrics import RunMetrics
+from common.scenario import Scenario
+from deploy.mcaplog import LogError, LogMessage, read_log
+from lab_sim.network import NetStats, NetworkModel
+from lab_sim.recorder import RECORDER_SCHEMA_VERSION
+
+LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb")
+
+
+@dataclass
+class RunLog:
+    """A log read and checked: config, scenario, keys, and the messages in log order."""
+
+    path: Path
+    cfg: Config
+    scenario: Scenario
+    controller: str
+    clock: str
+    time_scale: float
+    keys: Keys
+    messages: list[LogMessage]
+    truncated: bool
+    notes: list[str] = field(default_factory=list)
+
+
+def open_run_log(path: Path) -> RunLog:
+    """Read a run log and its metadata; raise LogError saying what is wrong or missing."""
+    info, msgs = read_log(path)
+    run = info.metadata.get("scdmpc.run")
+    if not msgs and not run:
+        raise LogError(f"{path}: the log holds no messages and no run metadata (empty or cut before the first record)")
+    if run is None:
+        raise LogError(f"{path}: no scdmpc.run metadata: not a log written by the lab simulator")
+    version = run.get("recorder_schema", "?")
+    if not version.isdigit() or int(version) > int(RECORDER_SCHEMA_VERSION):
+        raise LogError(f"{path}: recorder schema {version}, this build reads up to {RECORDER_SCHEMA_VERSION}: "
+                       f"use a newer scdmpc")
+    try:
+        cfg = build_config(json.loads(run["config"]), [])
+        scenario = Scenario.from_dict(json.loads(run["scenario"]))
+        keys = Keys(run["run_id"])
+        controller, clock, time_scale = run["controller"], run["clock"], float(run["time_scale"])
+    except (KeyError, ValueError, TypeError, ConfigError) as exc:
+        raise LogError(f"{path}: the run metadata is incomplete or invalid ({type(exc).__name__}: {exc})") from None
+    notes = []
+    newer = [m for m in msgs if m.error and "schema version" in m.error]
+    if newer:
+        notes.append(f"{len(newer)} messages of another message schema than {SCHEMA_VERSION} were skipped "
+                     f"(first: {newer[0].topic}: {newer[0].error})")
+    bad = [m for m in msgs if m.error and m not in newer]
+    if bad:
+        notes.append(f"{len(bad)} recorded messages could not be decoded (first: {bad[0].topic}: {bad[0].error})")
+    if info.truncated:
+        notes.append("the log is TRUNCATED (its writer did not finish): results cover what it holds")
+    return RunLog(path, cfg, scenario, controller, clock, time_scale, keys, msgs, info.truncated, notes)
+
+
+@dataclass
+class Recomputed:
+    summary: dict[str, Any]
+    metrics: RunMetrics
+    records: list[StepRecord]
+    agent_metrics: dict[int, dict[int, AgentMetrics]]  # step -> sender -> metrics that counted
+    link_delays_ms: dict[str, list[float]]
+    notes: list[str]
+
+
+def recompute(log: RunLog) -> Recomputed:
+    """Replay the lab's bookkeeping over the log; see the module docstring."""
+    cfg, keys = log.cfg, log.keys
+    metrics = RunMetrics(cfg, log.scenario, log.scenario.paths(cfg), log.controller)
+    stats = NetStats()
+    network = NetworkModel(cfg.network)
+    pending: dict[int, dict[int, AgentMetrics]] = defaultdict(dict)
+    counted: dict[int, dict[int, AgentMetrics]] = {}
+    records: list[StepRecord] = []
+    link_delays: dict[str, list[float]] = defaultdict(list)
+    step_topic = keys.step_record()
+    notes = list(log.notes)
+    last_record: StepRecord | None = None
+    for m in log.messages:
+        link = m.link
+        if link in ("eth", "wifi"):
+            delay_ms = (m.log_ns - m.publish_ns) / 1e6
+            stats.delay(link, delay_ms)
+            if link == "eth":
+                stats.relayed += 1
+                ends = keys.link_ends(m.topic)
+                name = f"eth:{ends[0]}->{ends[1]}" if ends else m.topic
+            else:
+                ends_node = m.metadata.get("dst", "") if m.metadata.get("src") == "lab" else m.metadata.get("src", "")
+                name = f"wifi:{ends_node.split('/')[-1]}"
+            link_delays[name].append(delay_ms)
+        elif link == "dropped":
+            kind = m.metadata.get("kind", "?")
+            if kind == "malformed":
+                stats.malformed[m.topic] = stats.malformed.get(m.topic, 0) + 1
+            else:
+                stats.dropped[kind] = stats.dropped.get(kind, 0) + 1
+        if m.topic == keys.netem() and m.encoding == "json":
+            change = m.json()
+            try:
+                network.update(str(change["target"]), dict(change["settings"]))
+            except (KeyError, TypeError, ConfigError) as exc:
+                notes.append(f"a recorded netem change could not be applied: {exc}")
+        if isinstance(m.message, AgentMetrics) and link == "sim":
+            pending[m.message.step][m.message.sender] = m.message
+        elif isinstance(m.message, StepRecord) and m.topic == step_topic:
+            rec = m.message
+            used = [pending[rec.step][s] for s in rec.counted if s in pending[rec.step]]
+            if len(used) != len(rec.counted):
+                missing = sorted(set(rec.counted) - set(pending[rec.step]))
+                notes.append(f"step {rec.step}: the metrics of {missing} counted in the run but are not in the log")
+            if not used:
+                used = [AgentMetrics(sender=-2, step=rec.step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
+                                     outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
+                                     inconsistency_m=0.0, status="no agent")]
+            elif rec.deadline_missed:
+                from dataclasses import replace
+
+                used = [*used[:-1], replace(used[-1], deadline_missed=True)]
+            substates = [rec.substates[k] for k in range(len(rec.substates))]
+            metrics.record_step(rec.step, rec.step * cfg.controller.dt_s, rec.states, substates, list(rec.plans), used,
+                                max(u.computation_time_ns for u in used) * 1e-6)
+            metrics.check_formation((rec.step + 1) * cfg.controller.dt_s, rec.end_states)
+            counted[rec.step] = {u.sender: u for u in used}
+            pending.pop(rec.step, None)
+            records.append(rec)
+            last_record = rec
+    if not records:
+        raise LogError(f"{log.path}: the log holds no step records (recorder schema {RECORDER_SCHEMA_VERSION} writes "
+                       f"one per step on {step_topic}); was it cut before the first step ended?")
+    if last_record is not None:
+        stats.dropped["inbox_full"] = last_record.inbox_full
+    summary = metrics.summary(log.scenario.seed)
+    summary["clock"] = log.clock
+    summary["time_scale"] = log.time_scale
+    lost = last_record.lost if last_record is not None else ()
+    summary["agents_lost"] = sorted("central" if x == -1 else str(x) for x in lost)
+    summary["network"] = stats.summary()
+    summary["network_config"] = network.cfg.to_dict()
+    summary["recorded_messages"] = len(log.messages)
+    if log.truncated:
+        summary["log_truncated"] = True
+        notes.append(f"summary of steps 0..{records[-1].step} (the last complete step record); recorded_messages "
+                     f"counts the messages up to the cut")
+    return Recomputed(summary, metrics, records, counted, dict(link_delays), notes)
+
+
+def compare(ours: dict[str, Any], theirs: dict[str, Any], rel: float = 1e-9) -> list[str]:
+    """Differences between two summaries (launcher-only keys ignored); empty when equal within round-off."""
+    out = []
+
+    def walk(a: Any, b: Any, where: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                if not where and k in LAUNCHER_KEYS:
+                    continue
+                if k not in a or k not in b:
+                    out.append(f"{where}{k}: only in {'the run' if k in b else 'the report'}")
+                else:
+                    walk(a[k], b[k], f"{where}{k}.")
+        elif isinstance(a, float) or isinstance(b, float):
+            if a is None or b is None or not math.isclose(float(a), float(b), rel_tol=rel, abs_tol=1e-12):
+                out.append(f"{where[:-1]}: report {a!r}, run {b!r}")
+        elif a != b:
+            out.append(f"{where[:-1]}: report {a!r}, run {b!r}")
+
+    walk(ours, theirs, "")
+    return out
+
+
+# -- figures --------------------------------------------------------------------------------------------
+def _instants(text: str | None, records: list[StepRecord], dt_s: float) -> list[int]:
+    """Step indices into records at the requested times [s] (default: start, 1/3, 2/3, end)."""
+    if not text:
+        n = len(records)
+        return sorted({0, n // 3, 2 * n // 3, n - 1})
+    out = []
+    for part in text.split(","):
+        try:
+            t = float(part)
+        except ValueError:
+            raise ConfigError(f"--instants: expected times in seconds like 0,4,8, got {part!r}") from None
+        out.append(min(range(len(records)), key=lambda k: abs(records[k].step * dt_s - t)))
+    return sorted(set(out))
+
+
+def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = None) -> list[tuple[Path, str]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    from common.geometry import footprint_corners
+
+    cfg = log.cfg
+    dt = cfg.controller.dt_s
+    n = log.scenario.n
+    colors = plt.cm.tab20(np.linspace(0, 1, max(n, 2)))
+    written: list[tuple[Path, str]] = []
+    t = np.array([rec.step * dt for rec in r.records])
+    states = np.array([rec.states for rec in r.records])  # (K, N, 5)
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for j, path in enumerate(log.scenario.paths(cfg)):
+        ax.plot(path.points[:, 0], path.points[:, 1], ls="--", lw=0.8, color=colors[j], alpha=0.6)
+        ax.plot(states[:, j, 0], states[:, j, 1], lw=1.5, color=colors[j], label=str(j))
+    picks = _instants(instants, r.records, dt)
+    for k in picks:
+        for j in range(n):
+            corners = footprint_corners(*states[k, j, :3], cfg.vehicle.length_m, cfg.vehicle.width_m)
+            alpha = 0.25 + 0.6 * (k == picks[-1])
+            ax.add_patch(Polygon(corners, closed=True, fc=colors[j], ec="k", lw=0.5, alpha=alpha))
+        ax.annotate(f"t={r.records[k].step * dt:.1f} s", states[k, 0, :2], fontsize=7)
+    goals = np.array(log.scenario.goals)
+    ax.plot(goals[:, 0], goals[:, 1], "k+", ms=8, label="goals")
+    ax.set_xlim(0, log.scenario.area_m[0])
+    ax.set_ylim(0, log.scenario.area_m[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"Trajectories (solid) over reference paths (dashed); footprints at t = "
+                 f"{', '.join(f'{r.records[k].step * dt:.1f}' for k in picks)} s", fontsize=9)
+    ax.legend(fontsize=6, ncol=2, loc="lower right")
+    written.append((_save(fig, out / "trajectories.png", plt), "x-y trajectories over the reference paths"))
+
+    per = r.metrics.per_step
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    pd = np.array([p["path_dev_m"] for p in per])
+    sd = np.array([p["speed_dev_mps"] for p in per])
+    for j in range(n):
+        axes[0].plot(t, pd[:, j], color=colors[j], label=str(j))
+        axes[1].plot(t, sd[:, j], color=colors[j])
+    axes[0].set_ylabel("path deviation [m]")
+    axes[1].set_ylabel("speed deviation [m/s]")
+    axes[1].set_xlabel("simulated time [s]")
+    axes[0].legend(fontsize=6, ncol=8)
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle("Deviation from the reference per vehicle")
+    written.append((_save(fig, out / "deviation.png", plt), "path and speed deviation over time"))
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    senders = sorted({s for step in r.agent_metrics.values() for s in step})
+    for s in senders:
+        ts = [k * dt for k, step in sorted(r.agent_metrics.items()) if s in step]
+        vs = [step[s].computation_time_ns * 1e-6 for _k, step in sorted(r.agent_metrics.items()) if s in step]
+        label = {-1: "central", -2: "no agent"}.get(s, f"agent {s}")
+        ax.plot(ts, vs, lw=0.9, color=colors[s] if s >= 0 else "k", label=label)
+    deadline = cfg.controller.dt_s * cfg.controller.deadline_fraction * 1e3
+    if log.clock == "realtime":
+        ax.axhline(deadline * log.time_scale, color="r", ls=":", label="deadline")
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel("computation time [ms]")
+    ax.set_title(f"Computation time per agent and step ({log.clock} clock)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=6)
+    written.append((_save(fig, out / "computation.png", plt), "computation time per agent per step"))
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    axes[0].step(t, [p["sync_rounds"] for p in per], where="post")
+    axes[0].set_ylabel("sync rounds (max)")
+    axes[1].step(t, [p["outer"] for p in per], where="post", color="tab:orange")
+    axes[1].set_ylabel("outer iterations (max)")
+    axes[2].plot(t, [p["inconsistency_m"] for p in per], color="tab:green")
+    axes[2].set_ylabel("prediction inconsistency [m]")
+    axes[2].set_xlabel("simulated time [s]")
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle("Synchronization per step")
+    written.append((_save(fig, out / "synchronization.png", plt),
+                    "synchronization rounds, outer iterations and prediction inconsistency per step"))
+
+    if r.link_delays_ms:
+        names = sorted(r.link_delays_ms, key=lambda s: (s.split(":")[0], [int(x) for x in s.split(":")[1].replace("->", " ").split()
+                                                                         if x.isdigit()]))
+        fig, ax = plt.subplots(figsize=(9, max(3, 0.22 * len(names) + 1)))
+        ax.boxplot([r.link_delays_ms[k] for k in names], vert=False, tick_labels=names, showfliers=True,
+                   flierprops={"markersize": 2})
+        ax.set_xlabel("measured one-way delay (delivery - send) [ms]")
+        ax.set_title("Measured delay per link")
+        ax.tick_params(axis="y", labelsize=6)
+        ax.grid(alpha=0.3, axis="x")
+        written.append((_save(fig, out / "delays.png", plt), "measured delay per link"))
+    return written
+
+
+def _save(fig: Any, path: Path, plt: Any) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_html(out: Path, log: RunLog, r: Recomputed, figures: list[tuple[Path, str]], diffs: list[str] | None) -> Path:
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(json.dumps(v))}</td></tr>"
+                   for k, v in r.summary.items() if not isinstance(v, dict))
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in r.notes) or "<li>none</li>"
+    if diffs is None:
+        check = "<p>No summary.json of the run next to the log: nothing to compare with.</p>"
+    elif diffs:
+        check = "<p><b>Differs from the run's summary.json:</b></p><ul>" + "".join(
+            f"<li>{html.escape(d)}</li>" for d in diffs) + "</ul>"
+    else:
+        check = "<p>Equal to the run's own summary.json (every key the lab writes, within float round-off).</p>"
+    imgs = "".join(f"<h2>{html.escape(caption)}</h2><img src='data:image/png;base64,"
+                   f"{base64.b64encode(p.read_bytes()).decode()}' style='max-width:100%'>" for p, caption in figures)
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>scdmpc report {html.escape(log.keys.run_id)}</title>"
+            "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}td{padding:2px 8px;border-bottom:1px solid #ddd}"
+            "</style></head><body>"
+            f"<h1>Run {html.escape(log.keys.run_id)}: {html.escape(log.controller)}, {log.scenario.n} vehicles, "
+            f"seed {log.scenario.seed}, clock {html.escape(log.clock)}</h1><p>Log: {html.escape(str(log.path))}</p>"
+            f"{check}<h2>Notes</h2><ul>{notes}</ul><h2>Summary</h2><table>{rows}</table>{imgs}</body></html>")
+    path = out / "report.html"
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from deploy.cli import write_json_atomic
+
+    try:
+        log = open_run_log(args.log)
+        result = recompute(log)
+    except LogError as exc:
+        print(f"scdmpc report: error: {exc}", file=sys.stderr)
+        return 2
+    against = args.compare if args.compare is not None else args.log.parent / "summary.json"
+    diffs = None
+    if against.is_file():
+        try:
+            diffs = compare(result.summary, json.loads(against.read_text()))
+        except json.JSONDecodeError as exc:
+            print(f"scdmpc report: error: {against} is not JSON ({exc})", file=sys.stderr)
+            return 2
+    elif args.compare is not None:
+        print(f"scdmpc report: error: --compare {against} does not exist", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(args.out / "summary.json", result.summary)
+    figures = [] if args.no_figures else draw_figures(result, log, args.out, args.instants)
+    page = write_html(args.out, log, result, figures, diffs)
+    for note in result.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"{len(result.records)} steps, {len(log.messages)} messages; summary: {args.out / 'summary.json'}; page: {page}")
+    if diffs is None:
+        print(f"no run summary to compare with (looked for {against})")
+    elif diffs:
+        print(f"DIFFERS from {against} in {len(diffs)} key(s):")
+        for d in diffs[:20]:
+            print(f"  {d}")
+        return 1
+    else:
+        print(f"equal to {against} (launcher-only keys {', '.join(LAUNCHER_KEYS)} are not in the log)")
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", type=Path, help="a run.mcap file")
+    p.add_argument("--out", type=Path, required=True, help="output directory: summary.json, PNG figures, report.html")
+    p.add_argument("--compare", type=Path, default=None,
+                   help="summary.json to compare with (default: the one next to the log, if any)")
+    p.add_argument("--instants", default=None, metavar="T1,T2,...",
+                   help="simulated times [s] of the footprints in trajectories.png (default: start, 1/3, 2/3, end)")
+    p.add_argument("--no-figures", action="store_true", help="summary.json and report.html only")
