@@ -169,7 +169,8 @@ def formation_goals(n: int, cfg: Config) -> list[Pose]:
     for r in range(rows):
         m = math.ceil(left / (rows - r))
         if r == 0:
-            spacing = min(sc.goal_spacing_m, width / (m - 1 + (0.5 if rows > 1 else 0.0))) if m > 1 else 0.0
+            # one row: at most goal_spacing_m apart; more rows: the whole width, for room to pass and park
+            spacing = (min(sc.goal_spacing_m, width / (m - 1)) if rows == 1 else width / (m - 0.5)) if m > 1 else 0.0
             x0 = sc.area_m[0] / 2 - spacing * (m - 1 + (0.5 if rows > 1 else 0.0)) / 2
         # rows below the first are shifted by half a spacing, so that a vehicle bound for a row above
         # drives through a gap instead of through a goal of the rows below

@@ -9,6 +9,9 @@
 * ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
   latency beyond the configured delay at the receiver, and the lab process's CPU share.
 * ``matrix``: the closed-loop matrix (N x seeds x both controllers), a row per N and controller.
+* ``replay``: ``scdmpc replay --log LOG`` at each ``--rates`` value, received by a subscriber in
+  this process: error of every inter-message gap against the recorded gap / rate (p50, p99, max)
+  and the played duration against the recorded duration / rate.
 
 The process is pinned to one core (``--cores 1``, the default) so the solvers run as on one
 compute node. Report medians and p99; the machine is shared and noisy.
@@ -32,7 +35,7 @@ from common.scenario import formation
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from deploy.cli import _int_list
 
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix"), help="what to measure")
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay"), help="what to measure")
     p.add_argument("--vehicles", type=_int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
     p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
@@ -43,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     p.add_argument("--eth-delay", type=float, default=5.0, metavar="MS", help="relay: configured Ethernet delay (default 5)")
     p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
+    p.add_argument("--log", type=Path, default=None, help="replay: the run.mcap to play")
+    p.add_argument("--rates", default="1,10", help="replay: playback rates (default 1,10)")
 
 
 def _pin(cores: int) -> str:
@@ -259,16 +264,72 @@ def _markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def bench_replay(args: argparse.Namespace) -> list[dict]:
+    """Replay a log at each rate; a subscriber here measures the gaps it receives (see module docstring)."""
+    import subprocess
+
+    from common.errors import ConfigError
+    from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
+    from deploy.mcaplog import read_log
+    from deploy.replay import ReplaySchedule
+
+    if args.log is None or not args.log.is_file():
+        raise ConfigError("bench replay: give --log RUN.mcap (a recorded fleet run)")
+    info, msgs = read_log(args.log)
+    run_id = json.loads(json.dumps(info.metadata.get("scdmpc.run", {}))).get("run_id", "")
+    prefix = f"scdmpc/{run_id}"
+    schedule = ReplaySchedule.build(msgs, prefix, "bench/replay", None)
+    recorded = np.array([it.offset_ns for it in schedule.items], dtype=float)
+    rows = []
+    for rate in [float(r) for r in args.rates.split(",")]:
+        ep = endpoint(free_tcp_port())
+        proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "replay", str(args.log), "--rate", str(rate),
+                                 "--prefix", "bench/replay", "--start-paused", "--listen", ep],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        got: list[int] = []
+        try:
+            assert proc.stdout is not None
+            first = proc.stdout.readline()
+            if "ready" not in first:
+                raise ConfigError(f"bench replay: the replay did not start: {first.strip()}")
+            with open_session(session_config("client", connect=[ep])) as s:
+                def on_sample(sample: object, got: list[int] = got) -> None:
+                    if not str(sample.key_expr).endswith("/replay/control"):  # type: ignore[attr-defined]
+                        got.append(time.monotonic_ns())
+
+                sub = s.declare_subscriber("bench/replay/**", on_sample)
+                time.sleep(0.5)  # the subscription reaches the router
+                reliable_put(s, "bench/replay/replay/control", b"resume")
+                proc.wait(timeout=schedule.duration_ns / 1e9 / rate + 60)
+                time.sleep(0.3)
+                sub.undeclare()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        played = np.array(got[:len(recorded)], dtype=float)
+        n = min(len(played), len(recorded))
+        gap_err = np.abs(np.diff(played[:n]) - np.diff(recorded[:n]) / rate) / 1e6
+        rows.append({"rate": rate, "messages_sent": len(recorded), "messages_received": len(got),
+                     "log_s": round(recorded[-1] / 1e9, 3), "played_s": round((played[n - 1] - played[0]) / 1e9, 3),
+                     "speedup": round(recorded[n - 1] / (played[n - 1] - played[0]), 3),
+                     "gap_err_p50_ms": round(float(np.percentile(gap_err, 50)), 4),
+                     "gap_err_p99_ms": round(float(np.percentile(gap_err, 99)), 4),
+                     "gap_err_max_ms": round(float(gap_err.max()), 3)})
+    return rows
+
+
 def main(args: argparse.Namespace) -> int:
     # the relay bench measures other processes (which would inherit the pinning)
-    if args.kind == "relay":  # it measures other processes (which would inherit the pinning)
-        pinned = "not pinned (lab process measured)"
+    if args.kind in ("relay", "replay"):  # it measures other processes (which would inherit the pinning)
+        pinned = "not pinned (other processes measured)"
     elif args.kind == "matrix":  # one worker process per core; timings are noisy, decisions are not
         pinned = f"{args.cores} worker process(es)"
     else:
         pinned = _pin(args.cores)
     t0 = time.monotonic()
-    kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix}
+    kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
+             "replay": bench_replay}
     rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")

@@ -255,6 +255,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     rerun.add_arguments(p)
     p.set_defaults(func=rerun.cmd_rerun)
+    p = sub.add_parser("replay", help="republish a run's MCAP log on Zenoh at the recorded timing (rate, filters, pause)")
+    from deploy import replay
+
+    replay.add_arguments(p)
+    p.set_defaults(func=replay.cmd_replay)
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)
