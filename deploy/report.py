@@ -312,7 +312,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
         names = sorted(r.link_delays_ms, key=lambda s: (s.split(":")[0], [int(x) for x in s.split(":")[1].replace("->", " ").split()
                                                                          if x.isdigit()]))
         fig, ax = plt.subplots(figsize=(9, max(3, 0.22 * len(names) + 1)))
-        ax.boxplot([r.link_delays_ms[k] for k in names], vert=False, tick_labels=names, showfliers=True,
+        ax.boxplot([r.link_delays_ms[k] for k in names], orientation="horizontal", tick_labels=names, showfliers=True,
                    flierprops={"markersize": 2})
         ax.set_xlabel("measured one-way delay (delivery - send) [ms]")
         ax.set_title("Measured delay per link")

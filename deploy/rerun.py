@@ -46,6 +46,7 @@ class Divergence:
 @dataclass
 class StepOutputs:
     messages: dict[tuple[int, int, int], PlanMessage] = field(default_factory=dict)
+    variants: dict[tuple[int, int, int], list[PlanMessage]] = field(default_factory=dict)  # differing copies
     commands: dict[int, Command] = field(default_factory=dict)
     metrics: AgentMetrics | None = None
 
@@ -114,7 +115,10 @@ def _add_output(outputs: dict[int, StepOutputs], msg: PlanMessage, m: Any, seen:
         return
     seen.add(m.data)
     out = outputs.setdefault(msg.step, StepOutputs())
-    out.messages[(msg.outer, msg.phase, msg.round)] = msg
+    key = (msg.outer, msg.phase, msg.round)
+    out.messages.setdefault(key, msg)
+    if out.messages[key] is not msg:  # the copies relayed to different neighbours differ: check each
+        out.variants.setdefault(key, []).append(msg)
 
 
 def _compare_step(step: int, rec: StepOutputs, ours: StepOutputs, tol: float) -> Divergence | None:
@@ -124,9 +128,10 @@ def _compare_step(step: int, rec: StepOutputs, ours: StepOutputs, tol: float) ->
             return Divergence(step, where, "(message)", "not sent", "sent")
         if key not in ours.messages:
             return Divergence(step, where, "(message)", "sent", "not sent")
-        d = _diff_fields(rec.messages[key], ours.messages[key], set(), tol)
-        if d:
-            return Divergence(step, where, *d)
+        for variant in [rec.messages[key], *rec.variants.get(key, [])]:
+            d = _diff_fields(variant, ours.messages[key], set(), tol)
+            if d:
+                return Divergence(step, where, *d)
     for vid in sorted(set(rec.commands) | set(ours.commands)):
         if vid not in rec.commands or vid not in ours.commands:
             return Divergence(step, f"command for vehicle {vid}", "(command)",

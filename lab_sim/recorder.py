@@ -24,7 +24,7 @@ from typing import Any
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-RECORDER_SCHEMA_VERSION = "1"
+RECORDER_SCHEMA_VERSION = "2"  # 2: StepRecord on P/lab/step, malformed messages recorded
 
 SCENE_SCHEMA = {
     "title": "foxglove.SceneUpdate",
