@@ -494,7 +494,7 @@ class LabProcess:
             "step": step, "sim_time_s": step * self.cfg.controller.dt_s,
             "max_computation_time_ms": last["compute_ms"], "sync_rounds": last["sync_rounds"],
             "outer_iterations": last["outer"], "min_distance_m": _finite(self.metrics.min_distance_m),
-            "path_deviation_m": last["path_dev_m"],
+            "path_deviation_m": last["path_dev_m"], "speed_deviation_mps": last["speed_dev_mps"],
             "computation_time_ms": {str(m.sender): m.computation_time_ns * 1e-6 for m in agent_metrics},
             "deadline_misses": self.metrics.deadline_misses, "fallbacks": self.metrics.fallbacks}, schema="scdmpc.StepMetrics",
             log_ns=now)

@@ -1,0 +1,97 @@
+"""The experiment runner: a small sweep end to end, the CSV schema, resumption, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import pytest
+
+from deploy.cli import main
+from deploy.experiment import RunParams
+from deploy.results import FIXED_COLUMNS
+
+SUMMARY_KEYS_DOC = "docs/summary.md"
+
+
+def _rows(out):
+    with open(out / "results.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def small_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    code = main(["experiment", "--vehicles", "2,3", "--seeds", "1-2", "--duration", "3", "--jobs", "2",
+                 "--out", str(out), "--quiet"])
+    return out, code
+
+
+def test_a_small_sweep_writes_results_table_and_figures(small_sweep):
+    out, code = small_sweep
+    assert code == 0
+    rows = _rows(out)
+    assert len(rows) == 8
+    assert {(r["controller"], r["vehicles"], r["seed"]) for r in rows} == {
+        (c, str(n), str(s)) for c in ("cmpc", "scdmpc") for n in (2, 3) for s in (1, 2)}
+    summary = json.loads((out / "runs" / "scdmpc-n2-s1" / "summary.json").read_text())
+    row = next(r for r in rows if r["run_id"] == "scdmpc-n2-s1")
+    for key, value in summary.items():  # every summary key is a column, with the run's value
+        assert key in row, key
+        if isinstance(value, float):
+            assert float(row[key]) == pytest.approx(value, rel=1e-12)
+    assert list(rows[0])[:len(FIXED_COLUMNS)] == list(FIXED_COLUMNS)
+    assert all(r["status"] in ("reached", "not_reached") for r in rows)
+    table = (out / "table.md").read_text()
+    assert "8 of 8 runs finished" in table and "| scdmpc | 3 | 2 |" in table and "CMPC / SCDMPC" in table
+    for fig in ("fig_deviation.png", "fig_computation.png"):
+        assert (out / fig).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_finished_run_is_not_redone_and_a_missing_one_is(small_sweep, capsys):
+    out, _ = small_sweep
+    done = out / "runs" / "cmpc-n3-s2"
+    stamp = (done / "summary.json").stat().st_mtime_ns
+    redo = out / "runs" / "scdmpc-n2-s2"
+    os.remove(redo / "summary.json")  # as if it had been interrupted
+    assert main(["experiment", "--vehicles", "2,3", "--seeds", "1-2", "--duration", "3", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "resuming: 7 of 8 runs already finished" in err and "1 runs to do" in err
+    assert "[1/1] scdmpc-n2-s2" in err
+    assert (done / "summary.json").stat().st_mtime_ns == stamp
+    assert (redo / "summary.json").is_file()
+    assert len(_rows(out)) == 8
+
+
+def test_run_ids_name_every_swept_value():
+    assert RunParams("scdmpc", 4, 2).run_id == "scdmpc-n4-s2"
+    assert RunParams("cmpc", 4, 2, eth_delay_ms=5.0, wifi_delay_ms=0.0).run_id == "cmpc-n4-s2-eth5-wifi0"
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--eth-delay", "5"], "only with --runtime fleet"),
+    (["--vehicles", "40"], "start"),
+    (["--controllers", "dmpc"], "expected a list of scdmpc, cmpc"),
+    (["--runtime", "fleet", "--eth-delay", "5,x"], "expected a number"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, words):
+    out = tmp_path / "exp"
+    assert main(["experiment", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err, err
+    assert not out.exists()
+
+
+@pytest.mark.xdist_group("fleet")
+def test_a_fleet_delay_sweep_keeps_each_runs_log(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["experiment", "--runtime", "fleet", "--vehicles", "2", "--seeds", "1", "--controllers", "scdmpc",
+                 "--wifi-delay", "0,20", "--duration", "3", "--out", str(out), "--quiet"]) == 0
+    rows = _rows(out)
+    assert [r["wifi_delay_ms"] for r in rows] == ["0.0", "20.0"]
+    for r in rows:
+        assert (out / "runs" / r["run_id"] / "run.mcap").is_file()
+        assert r["network_config.wifi.delay_ms"] == r["wifi_delay_ms"]
+    assert float(rows[1]["network.wifi_delay_ms.p50"]) >= 19.0
+    assert (out / "fig_delay_sweep.png").is_file()
