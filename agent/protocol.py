@@ -48,7 +48,7 @@ from agent.sync import average, metropolis_weights, owner_weights, spread, unwra
 from common.config import Config
 from common.graph import CouplingGraph, coupling_graph
 from common.messages import PHASE_ABORT, PHASE_DECISION, PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
-from common.model import SPEED, STEER, VehicleModel
+from common.model import SPEED, STEER, VehicleModel, brake_speed
 from common.scenario import FleetReferences, ReferencePath
 
 
@@ -113,7 +113,7 @@ def braking_plan(state: np.ndarray, model: VehicleModel, steps: int, dt_s: float
     inputs = np.empty((steps, 2))
     v = state[SPEED]
     for k in range(steps):
-        v = max(v - rate[0], min(0.0, v))
+        v = brake_speed(v, rate[0])
         inputs[k] = (v, state[STEER])
     return model.rollout(state, inputs, dt_s)
 

@@ -122,3 +122,13 @@ class VehicleModel:
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def brake_speed(v: float, dv: float) -> float:
+    """Speed after braking by dv >= 0 from v: towards 0 from either side, never past it.
+
+    Braking from reverse must slow the reversing vehicle down too (a one-sided max(v - dv, ...)
+    kept a reversing vehicle reversing: found as a collision at 16 vehicles with reversing allowed).
+    """
+    return max(v - dv, 0.0) if v > 0 else min(v + dv, 0.0)
+

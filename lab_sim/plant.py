@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.messages import Command
-from common.model import SPEED, STEER, VehicleModel
+from common.model import SPEED, STEER, VehicleModel, brake_speed
 
 
 class Plant:
@@ -67,7 +67,7 @@ class Plant:
                 v = self.states[j, SPEED]
                 decel = self.stop_decel if self.emergency[j] else self.model.params.max_acceleration_mps2
                 dv = decel * self.substep_s
-                u[j] = (max(v - dv, min(v, 0.0)), self.states[j, STEER])
+                u[j] = (brake_speed(v, dv), self.states[j, STEER])
                 self.stopped[j] = True
         return u
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.config import VehicleConfig
-from common.model import VehicleModel
+from common.model import VehicleModel, brake_speed
 
 MODEL = VehicleModel(VehicleConfig())
 
@@ -49,3 +49,27 @@ def test_vectorized_pose_step_matches_single():
     batch = MODEL.rk4_pose(poses.T, inputs.T, 0.02).T
     for k in range(2):
         assert batch[k] == pytest.approx(MODEL.rk4_pose(poses[k], inputs[k], 0.02))
+
+
+@given(st.floats(-1.0, 1.0), st.floats(0.001, 0.5))
+def test_braking_slows_down_from_either_direction_and_stops_at_zero(v, dv):
+    out = brake_speed(v, dv)
+    assert abs(out) <= abs(v)
+    assert out * v >= 0  # never past zero
+    assert abs(out) == pytest.approx(max(abs(v) - dv, 0.0), abs=1e-12)
+
+
+def test_braking_plan_and_plant_stop_a_reversing_vehicle():
+    from agent.protocol import braking_plan
+    from common.messages import Command
+    from lab_sim.plant import Plant
+
+    model = VehicleModel(VehicleConfig(min_speed_mps=-0.3))
+    state = np.array([1.0, 1.0, 0.0, -0.3, 0.0])
+    plan = braking_plan(state, model, 10, 0.2)
+    assert plan[-1, 3] == 0.0 and np.all(np.diff(plan[:, 3]) >= 0)
+    plant = Plant(model, state[None, :], 0.02, 1.0)
+    plant.apply(Command(sender=0, step=0, vehicle_id=0, start_time_ns=0, dt_ns=200_000_000, inputs=np.full((1, 2), -0.3)), 0)
+    plant.advance(0, 200_000_000)
+    plant.advance(200_000_000, 2_000_000_000)  # no valid command after the first period: the plant brakes
+    assert plant.states[0, 3] == 0.0
