@@ -108,7 +108,7 @@ class AgentShell:
                 self._tick()
                 continue
             if kind == "state":
-                self._on_state(key, payload, recv)
+                self._on_state(key, payload, recv, sent)
             elif kind == "plan":
                 self._on_plan(key, payload)
             elif kind == "alive" and "DELETE" in sample_kind:
@@ -127,7 +127,7 @@ class AgentShell:
                           f"(outer {self.core.outer}, {phase} round {rnd})")
             self._maybe_finish()
 
-    def _on_state(self, key: str, payload: bytes, recv_ns: int) -> None:
+    def _on_state(self, key: str, payload: bytes, recv_ns: int, sent_ns: int | None = None) -> None:
         try:
             msg = codec.decode(payload, VehicleStates)
             if msg.states.shape != (self.spec.scenario.n, 5):
@@ -155,7 +155,10 @@ class AgentShell:
         graph = coupling_graph(msg.states[:, :2], cc.radius_m, cc.max_degree, msg.controlled_mask())
         self._subscribe(set(graph.neighbours(self.id)))  # before solving, so neighbours' messages find us
         if self.cfg.lab.clock == "realtime" and (msg.step > 0 or not self.cfg.lab.untimed_first_step):
-            deadline = recv_ns + int(self.period_ns * self.cfg.controller.deadline_fraction)
+            # the deadline counts from when the lab sent the state list, less the WiFi delay it took, so
+            # that the command (same link back, assumed as slow) still reaches the vehicle in its period
+            sent = sent_ns if sent_ns is not None and sent_ns <= recv_ns else recv_ns
+            deadline = sent + int(self.period_ns * self.cfg.controller.deadline_fraction) - (recv_ns - sent)
         else:  # the lab waits for us, but a lost message must not stall the fleet
             deadline = recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)
         self._publish(self.core.begin_step(msg, deadline))

@@ -72,7 +72,7 @@ class ControllerConfig:
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(6, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)
     dynamics_tolerance_m: float = _f(0.05, "m", "synchronized plan vs rollout of its inputs (safety is checked on the rollout)", lo=0.0)
-    deadline_fraction: float = _f(0.9, "1", "fraction of dt_s an agent may use in real time", lo=0.05, hi=1.0)
+    deadline_fraction: float = _f(0.9, "1", "real time: an agent answers within this fraction of dt_s from the state list's send time, less its WiFi delay (assumed the same back)", lo=0.05, hi=1.0)
 
 
 @dataclass(frozen=True)
