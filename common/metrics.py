@@ -18,6 +18,15 @@ from common.messages import AgentMetrics
 from common.model import SPEED
 from common.scenario import FleetReferences, ReferencePath, Scenario
 
+NO_AGENT = -2  # sender of the placeholder metrics of a step no agent answered in time
+
+
+def no_agent_metrics(step: int) -> AgentMetrics:
+    """What a step counts when no agent's metrics arrived in time: a deadline miss, nothing else."""
+    return AgentMetrics(sender=NO_AGENT, step=step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
+                        outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
+                        inconsistency_m=0.0, status="no agent")
+
 
 @dataclass
 class RunMetrics:

@@ -23,7 +23,7 @@ import json
 import math
 import sys
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ from common.config import Config, build_config
 from common.errors import ConfigError
 from common.keys import Keys
 from common.messages import SCHEMA_VERSION, AgentMetrics, StepRecord
-from common.metrics import RunMetrics
+from common.metrics import RunMetrics, no_agent_metrics
 from common.scenario import Scenario
 from deploy.mcaplog import LogError, LogMessage, read_log
 from lab_sim.network import NetStats, NetworkModel
@@ -147,12 +147,8 @@ def recompute(log: RunLog) -> Recomputed:
                 missing = sorted(set(rec.counted) - set(pending[rec.step]))
                 notes.append(f"step {rec.step}: the metrics of {missing} counted in the run but are not in the log")
             if not used:
-                used = [AgentMetrics(sender=-2, step=rec.step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
-                                     outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
-                                     inconsistency_m=0.0, status="no agent")]
+                used = [no_agent_metrics(rec.step)]
             elif rec.deadline_missed:
-                from dataclasses import replace
-
                 used = [*used[:-1], replace(used[-1], deadline_missed=True)]
             substates = [rec.substates[k] for k in range(len(rec.substates))]
             metrics.record_step(rec.step, rec.step * cfg.controller.dt_s, rec.states, substates, list(rec.plans), used,

@@ -44,7 +44,7 @@ from common import codec
 from common.errors import CodecError, ConfigError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage, StepRecord, VehicleStates
-from common.metrics import RunMetrics
+from common.metrics import NO_AGENT, RunMetrics, no_agent_metrics
 from common.model import VehicleModel
 from common.runspec import RunSpec
 from common.transport import STAMP, open_session, read_stamp, reliable_publisher, reliable_put, session_config
@@ -463,10 +463,8 @@ class LabProcess:
         before = self._step_states
         agent_metrics = list(self.metrics_for_step.pop(step, {}).values())
         if not agent_metrics:
-            agent_metrics = [AgentMetrics(sender=-2, step=step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
-                                          outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
-                                          inconsistency_m=0.0, status="no agent")]
-        counted = tuple(-1 if m.sender < 0 else m.sender for m in agent_metrics if m.sender != -2)
+            agent_metrics = [no_agent_metrics(step)]
+        counted = tuple(-1 if m.sender < 0 else m.sender for m in agent_metrics if m.sender != NO_AGENT)
         if deadline_missed:
             agent_metrics = [*agent_metrics[:-1], _with_deadline(agent_metrics[-1])]
         plans = [p if p is not None else np.repeat(before[k:k + 1], self.cfg.controller.horizon_steps + 1, axis=0)
