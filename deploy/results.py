@@ -190,7 +190,8 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
             ss.append(float(vals.std()) if agg == "mean" else 0.0)
         return ns, ms, ss
 
-    for idx, setting in enumerate(settings):
+    vehicle_counts = {k[2] for k in g}
+    for idx, setting in enumerate(settings if len(vehicle_counts) > 1 else []):  # vs N needs several N
         suffix = "" if len(settings) == 1 else f"_{idx}"
         title = "" if len(settings) == 1 else f" ({_net_label(setting)})"
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
