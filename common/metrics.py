@@ -72,9 +72,11 @@ class RunMetrics:
         """One control step: states (N, 5) at its start, plant sub-step states after it, applied plans."""
         self.steps += 1
         progress = self.refs.update(states, t_s)
-        for j, path in enumerate(self.paths):
-            self.path_dev[j] += path.distance_to(states[j, :2])
-            self.speed_dev[j] += abs(states[j, SPEED] - float(path.speed_at(progress[j])))
+        path_dev = [path.distance_to(states[j, :2]) for j, path in enumerate(self.paths)]
+        speed_dev = [abs(states[j, SPEED] - float(path.speed_at(progress[j]))) for j, path in enumerate(self.paths)]
+        for j in range(len(self.paths)):
+            self.path_dev[j] += path_dev[j]
+            self.speed_dev[j] += speed_dev[j]
         vcfg = self.cfg.vehicle
         collided = False
         for sub in substates:
@@ -103,9 +105,8 @@ class RunMetrics:
         self.fallbacks += sum(m.fallback for m in agent_metrics)
         self.solver_failures += sum(m.solver_failures for m in agent_metrics)
         self.per_step.append({"step": step, "t_s": t_s, "compute_ms": self.step_compute_ms[-1],
-                              "path_dev_m": [round(float(path.distance_to(states[j, :2])), 6) for j, path in enumerate(self.paths)],
-                              "speed_dev_mps": [round(abs(float(states[j, SPEED] - path.speed_at(progress[j]))), 6)
-                                                for j, path in enumerate(self.paths)],
+                              "path_dev_m": [round(float(d), 6) for d in path_dev],
+                              "speed_dev_mps": [round(float(d), 6) for d in speed_dev],
                               "sync_rounds": self.sync_rounds[-1], "outer": self.outer_iterations[-1],
                               "inconsistency_m": self.inconsistency[-1],
                               "fallbacks": int(sum(m.fallback for m in agent_metrics)),

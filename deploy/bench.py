@@ -270,15 +270,13 @@ def bench_replay(args: argparse.Namespace) -> list[dict]:
 
     from common.errors import ConfigError
     from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
-    from deploy.mcaplog import read_log
     from deploy.replay import ReplaySchedule
+    from deploy.report import open_run_log
 
     if args.log is None or not args.log.is_file():
         raise ConfigError("bench replay: give --log RUN.mcap (a recorded fleet run)")
-    info, msgs = read_log(args.log)
-    run_id = json.loads(json.dumps(info.metadata.get("scdmpc.run", {}))).get("run_id", "")
-    prefix = f"scdmpc/{run_id}"
-    schedule = ReplaySchedule.build(msgs, prefix, "bench/replay", None)
+    log = open_run_log(args.log)
+    schedule = ReplaySchedule.build(log.messages, log.keys.prefix, "bench/replay", None)
     recorded = np.array([it.offset_ns for it in schedule.items], dtype=float)
     rows = []
     for rate in [float(r) for r in args.rates.split(",")]:

@@ -13,6 +13,7 @@ row per run: parameters, status and every summary key, nested keys joined with d
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -25,8 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
+from deploy.launch import PROJECT_ROOT, child_env
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
 NETWORK_AXES = ("eth_delay_ms", "eth_jitter_ms", "wifi_delay_ms", "wifi_jitter_ms", "loss")
 NETWORK_FLAGS = {"eth_delay_ms": "--eth-delay", "eth_jitter_ms": "--eth-jitter", "wifi_delay_ms": "--wifi-delay",
                  "wifi_jitter_ms": "--wifi-jitter", "loss": "--loss"}
@@ -196,11 +197,8 @@ class Runner:
 
     def __init__(self, spec: ExperimentSpec, out: Path, jobs: int, quiet: bool):
         self.spec, self.out, self.jobs, self.quiet = spec, out, jobs, quiet
-        self.env = dict(os.environ)
-        self.env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_ROOT), self.env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         # one thread per run: the runs are the parallelism, and timing must not fight hidden BLAS threads
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            self.env[var] = "1"
+        self.env = child_env(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self.running: dict[str, tuple[subprocess.Popen, RunParams, float, Any]] = {}
         self.failed: list[str] = []
 
@@ -256,21 +254,15 @@ class Runner:
         finally:
             for proc, _run, _t0, log in self.running.values():
                 # the child's own handlers stop its processes (the fleet launcher shuts its fleet down)
-                with _suppress():
+                with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(proc.pid, signal.SIGTERM)
                 try:
                     proc.wait(timeout=15)
                 except subprocess.TimeoutExpired:
-                    with _suppress():
+                    with contextlib.suppress(ProcessLookupError, PermissionError):
                         os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
                 log.close()
-
-
-def _suppress():
-    import contextlib
-
-    return contextlib.suppress(ProcessLookupError, PermissionError)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:

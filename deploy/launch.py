@@ -36,6 +36,14 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 GRACE_S = 5.0
 
 
+def child_env(**extra: str) -> dict[str, str]:
+    """Environment of a child process of ours: this project importable, plus ``extra``."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env.update(extra)
+    return env
+
+
 class FleetError(ScdmpcError):
     """The fleet could not be brought up or the lab failed."""
 
@@ -64,8 +72,7 @@ class Fleet:
     def _spawn(self, name: str, role: str, ident: Any, module: str, extra: list[str]) -> None:
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
         self._log_files.append(log)
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(PROJECT_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        env = child_env()
         env["PYTHONUNBUFFERED"] = "1"
         cmd = [sys.executable, "-m", module, "--spec", str(self.out / "run_spec.json"), *extra]
         self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)

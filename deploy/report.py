@@ -36,7 +36,8 @@ from common.messages import SCHEMA_VERSION, AgentMetrics, StepRecord
 from common.metrics import RunMetrics, no_agent_metrics
 from common.scenario import Scenario
 from deploy.mcaplog import LogError, LogMessage, read_log
-from lab_sim.network import NetStats, NetworkModel
+from deploy.plotting import pyplot, save
+from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
 from lab_sim.recorder import RECORDER_SCHEMA_VERSION
 
 LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb")
@@ -112,7 +113,6 @@ def recompute(log: RunLog) -> Recomputed:
     link_delays: dict[str, list[float]] = defaultdict(list)
     step_topic = keys.step_record()
     notes = list(log.notes)
-    last_record: StepRecord | None = None
     for m in log.messages:
         link = m.link
         if link in ("eth", "wifi"):
@@ -121,10 +121,10 @@ def recompute(log: RunLog) -> Recomputed:
             if link == "eth":
                 stats.relayed += 1
                 ends = keys.link_ends(m.topic)
-                name = f"eth:{ends[0]}->{ends[1]}" if ends else m.topic
+                name = eth_link(*ends) if ends else m.topic
             else:
                 ends_node = m.metadata.get("dst", "") if m.metadata.get("src") == "lab" else m.metadata.get("src", "")
-                name = f"wifi:{ends_node.split('/')[-1]}"
+                name = wifi_link(ends_node.split("/")[-1])
             link_delays[name].append(delay_ms)
         elif link == "dropped":
             kind = m.metadata.get("kind", "?")
@@ -157,17 +157,14 @@ def recompute(log: RunLog) -> Recomputed:
             counted[rec.step] = {u.sender: u for u in used}
             pending.pop(rec.step, None)
             records.append(rec)
-            last_record = rec
     if not records:
         raise LogError(f"{log.path}: the log holds no step records (recorder schema {RECORDER_SCHEMA_VERSION} writes "
                        f"one per step on {step_topic}); was it cut before the first step ended?")
-    if last_record is not None:
-        stats.dropped["inbox_full"] = last_record.inbox_full
+    stats.dropped["inbox_full"] = records[-1].inbox_full
     summary = metrics.summary(log.scenario.seed)
     summary["clock"] = log.clock
     summary["time_scale"] = log.time_scale
-    lost = last_record.lost if last_record is not None else ()
-    summary["agents_lost"] = sorted("central" if x == -1 else str(x) for x in lost)
+    summary["agents_lost"] = sorted("central" if x == -1 else str(x) for x in records[-1].lost)
     summary["network"] = stats.summary()
     summary["network_config"] = network.cfg.to_dict()
     summary["recorded_messages"] = len(log.messages)
@@ -218,11 +215,9 @@ def _instants(text: str | None, records: list[StepRecord], dt_s: float) -> list[
 
 
 def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = None) -> list[tuple[Path, str]]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
+
+    plt = pyplot()
 
     from common.geometry import footprint_corners
 
@@ -255,7 +250,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     ax.set_title(f"Trajectories (solid) over reference paths (dashed); footprints at t = "
                  f"{', '.join(f'{r.records[k].step * dt:.1f}' for k in picks)} s", fontsize=9)
     ax.legend(fontsize=6, ncol=2, loc="lower right")
-    written.append((_save(fig, out / "trajectories.png", plt), "x-y trajectories over the reference paths"))
+    written.append((save(fig, out / "trajectories.png"), "x-y trajectories over the reference paths"))
 
     per = r.metrics.per_step
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -271,7 +266,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle("Deviation from the reference per vehicle")
-    written.append((_save(fig, out / "deviation.png", plt), "path and speed deviation over time"))
+    written.append((save(fig, out / "deviation.png"), "path and speed deviation over time"))
 
     fig, ax = plt.subplots(figsize=(9, 4))
     senders = sorted({s for step in r.agent_metrics.values() for s in step})
@@ -288,7 +283,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     ax.set_title(f"Computation time per agent and step ({log.clock} clock)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=6)
-    written.append((_save(fig, out / "computation.png", plt), "computation time per agent per step"))
+    written.append((save(fig, out / "computation.png"), "computation time per agent per step"))
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     axes[0].step(t, [p["sync_rounds"] for p in per], where="post")
@@ -301,7 +296,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle("Synchronization per step")
-    written.append((_save(fig, out / "synchronization.png", plt),
+    written.append((save(fig, out / "synchronization.png"),
                     "synchronization rounds, outer iterations and prediction inconsistency per step"))
 
     if r.link_delays_ms:
@@ -314,15 +309,8 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
         ax.set_title("Measured delay per link")
         ax.tick_params(axis="y", labelsize=6)
         ax.grid(alpha=0.3, axis="x")
-        written.append((_save(fig, out / "delays.png", plt), "measured delay per link"))
+        written.append((save(fig, out / "delays.png"), "measured delay per link"))
     return written
-
-
-def _save(fig: Any, path: Path, plt: Any) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
 
 
 def write_html(out: Path, log: RunLog, r: Recomputed, figures: list[tuple[Path, str]], diffs: list[str] | None) -> Path:

@@ -93,15 +93,11 @@ def recorded_io(log: RunLog, agent: int | None) -> tuple[list[tuple[int, str, An
             continue
         if isinstance(msg, VehicleStates) and m.topic == keys.state(name) and m.link == "wifi":
             inputs.append((m.log_ns, "state", msg))
-        elif isinstance(msg, PlanMessage) and m.link == "eth" and agent is not None:
+        elif isinstance(msg, PlanMessage) and m.link in ("eth", "dropped") and agent is not None:
             ends = keys.link_ends(m.topic)
-            if ends and ends[1] == agent:
+            if ends and ends[1] == agent and m.link == "eth":  # delivered to the agent
                 inputs.append((m.log_ns, "plan", msg))
-            elif ends and ends[0] == agent:
-                _add_output(outputs, msg, m, seen)
-        elif isinstance(msg, PlanMessage) and m.link == "dropped" and agent is not None:
-            ends = keys.link_ends(m.topic)
-            if ends and ends[0] == agent:
+            elif ends and ends[0] == agent:  # sent by the agent, delivered or not
                 _add_output(outputs, msg, m, seen)
         elif isinstance(msg, Command) and m.link in ("wifi", "dropped") and msg.sender == (-1 if agent is None else agent):
             outputs.setdefault(msg.step, StepOutputs()).commands[msg.vehicle_id] = msg

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from deploy.plotting import pyplot, save
+
 FIXED_COLUMNS = ("run_id", "status", "exit_status", "wall_s", "controller", "vehicles", "seed", "eth_delay_ms",
                  "eth_jitter_ms", "wifi_delay_ms", "wifi_jitter_ms", "loss")
 
@@ -85,6 +87,11 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _floats(rows: list[dict[str, Any]], key: str) -> list[float]:
+    """The values of ``key`` in the rows that have one."""
+    return [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+
+
 def _setting(r: dict[str, Any]) -> tuple:
     return tuple(r.get(a) for a in FIXED_COLUMNS[7:])
 
@@ -124,7 +131,7 @@ def table_md(rows: list[dict[str, Any]], spec: Any) -> str:
     g = groups(rows)
     for (setting, controller, n), rs in g.items():
         def col(k: str, rs: list[dict[str, Any]] = rs) -> list[float]:
-            return [float(r[k]) for r in rs if r.get(k) not in (None, "")]
+            return _floats(rs, k)
         mind = col("min_distance_m")
         lines.append(
             f"| {_net_label(setting)} | {controller} | {n} | {len(rs)} | {sum(r['status'] == 'reached' for r in rs)} "
@@ -168,11 +175,7 @@ COLORS = {"cmpc": "tab:red", "scdmpc": "tab:blue"}
 
 def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
     """Fig. 2 / Fig. 3 analogues per network setting, and delay-sweep figures if the grid has a sweep."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     written: list[Path] = []
     g = groups(rows)
     settings = sorted({k[0] for k in g}, key=lambda s: tuple(-1 if v is None else v for v in s))
@@ -182,7 +185,7 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
         for (st, c, n), rs in g.items():
             if st != setting or c != controller:
                 continue
-            vals = np.array([float(r[key]) for r in rs if r.get(key) not in (None, "")])
+            vals = np.array(_floats(rs, key))
             if not len(vals):
                 continue
             ns.append(n)
@@ -206,11 +209,7 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
             ax.grid(alpha=0.3)
             ax.legend()
         fig.suptitle(f"Deviations vs number of vehicles (mean ± std over seeds){title}")
-        fig.tight_layout()
-        path = out / f"fig_deviation{suffix}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(save(fig, out / f"fig_deviation{suffix}.png", dpi=110))
 
         fig, ax = plt.subplots(figsize=(6, 4))
         for c in ("cmpc", "scdmpc"):
@@ -226,15 +225,11 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
         ax.set_title(f"Maximum computation time{title}")
-        fig.tight_layout()
-        path = out / f"fig_computation{suffix}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(save(fig, out / f"fig_computation{suffix}.png", dpi=110))
 
     sweep = delay_sweep(rows)
     if sweep:
-        written.append(sweep_figure(out, sweep, plt))
+        written.append(sweep_figure(out, sweep))
     return written
 
 
@@ -253,7 +248,7 @@ def delay_sweep(rows: list[dict[str, Any]]) -> dict[tuple, dict[float, dict[str,
         agg[key] = {}
         for e, rs in sorted(by_eth.items()):
             def vals(k: str, rs: list[dict] = rs) -> list[float]:
-                return [float(r[k]) for r in rs if r.get(k) not in (None, "")]
+                return _floats(rs, k)
             agg[key][e] = {"path": float(np.mean(vals("path_deviation_m") or [math.nan])),
                            "min_distance": float(min(vals("min_distance_m") or [math.nan])),
                            "deadline_misses": float(np.mean(vals("deadline_misses") or [math.nan])),
@@ -263,7 +258,8 @@ def delay_sweep(rows: list[dict[str, Any]]) -> dict[tuple, dict[float, dict[str,
     return agg
 
 
-def sweep_figure(out: Path, sweep: dict, plt: Any) -> Path:
+def sweep_figure(out: Path, sweep: dict) -> Path:
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 8))
     panels = (("path", "avg. cumulative path deviation [m]"), ("min_distance", "minimum distance [m] (min over seeds)"),
               ("deadline_misses", "deadline misses per run"), ("fallbacks", "fallbacks per run"))
@@ -281,11 +277,7 @@ def sweep_figure(out: Path, sweep: dict, plt: Any) -> Path:
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
     fig.suptitle("Delay sweep (mean over seeds; line style: WiFi delay)")
-    fig.tight_layout()
-    path = out / "fig_delay_sweep.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, out / "fig_delay_sweep.png", dpi=110)
 
 
 def write_outputs(out: Path, rows: list[dict[str, Any]], spec: Any, with_figures: bool = True) -> None:

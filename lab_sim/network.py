@@ -23,7 +23,7 @@ from common.config import LINK_NAME, LinkSettings, NetworkConfig
 from common.errors import ConfigError
 
 
-def wifi_link(i: int) -> str:
+def wifi_link(i: int | str) -> str:
     return f"wifi:{i}"
 
 

@@ -37,20 +37,21 @@ pytestmark = pytest.mark.xdist_group("fleet")
 PROJECT = Path(__file__).resolve().parents[2]
 
 
+def _fleet_run(tmp_path_factory, name: str, n: int, seed: int, overrides: list[str]) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp(name)
+    cfg = build_config({}, overrides)
+    return out, run_fleet(cfg, formation(n, seed, cfg), "scdmpc", out, quiet=True)
+
+
 @pytest.fixture(scope="module")
 def simulated_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim_fleet")
-    cfg = build_config({}, ["network.eth.delay_ms=2", "network.eth.jitter_ms=1", "network.wifi.delay_ms=1"])
-    summary = run_fleet(cfg, formation(4, 1, cfg), "scdmpc", out, quiet=True)
-    return out, summary
+    return _fleet_run(tmp_path_factory, "sim_fleet", 4, 1,
+                      ["network.eth.delay_ms=2", "network.eth.jitter_ms=1", "network.wifi.delay_ms=1"])
 
 
 @pytest.fixture(scope="module")
 def realtime_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rt_fleet")
-    cfg = build_config({}, ["lab.clock=realtime", "lab.time_scale=2", "network.eth.delay_ms=3"])
-    summary = run_fleet(cfg, formation(3, 2, cfg), "scdmpc", out, quiet=True)
-    return out, summary
+    return _fleet_run(tmp_path_factory, "rt_fleet", 3, 2, ["lab.clock=realtime", "lab.time_scale=2", "network.eth.delay_ms=3"])
 
 
 @pytest.mark.parametrize("which", ["simulated_run", "realtime_run"])
