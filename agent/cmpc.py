@@ -1,7 +1,8 @@
 """Centralized MPC (CMPC) baseline: one OCP over all vehicles, same model, costs and constraints.
 
 Every pair of vehicles is coupled (safety distance at every prediction step), every weight is 1.
-:meth:`CentralController.step` takes the state list and returns one command per vehicle.
+It implements :class:`agent.controller.Controller` as the central node: :meth:`begin_step` decides
+the step at once (one command per vehicle), no protocol message is ever sent or received.
 """
 
 from __future__ import annotations
@@ -10,23 +11,25 @@ import time
 
 import numpy as np
 
+from agent.controller import Status, StepResult
 from agent.feasibility import check_plans
 from agent.ocp import MultiVehicleOcp
-from agent.protocol import StepResult, braking_plan, shifted_plan
+from agent.protocol import braking_plan, shifted_plan, shifted_warm_start
 from common.config import Config
-from common.messages import AgentMetrics, Command, VehicleStates
+from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
 from common.model import SPEED, STEER, VehicleModel
+from common.nodes import CENTRAL
 from common.scenario import FleetReferences, ReferencePath
-
-CENTRAL_ID = -1
 
 
 class CentralController:
     """The CMPC controller for all vehicles of a scenario."""
 
     def __init__(self, paths: list[ReferencePath], cfg: Config, solve_log: dict[int, list[float]] | None = None):
+        self.node = CENTRAL
         self.cfg = cfg
         self.n = len(paths)
+        self.vehicles = tuple(range(self.n))
         self.model = VehicleModel(cfg.vehicle)
         self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
         self.ocp = MultiVehicleOcp(self.model, cfg.controller, self.n, None, 0)
@@ -34,23 +37,38 @@ class CentralController:
             self.ocp.solve_times_s = solve_log.setdefault(self.n, [])
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
         self._prev: np.ndarray | None = None  # (N, N_p + 1, 5) last applied plans
+        self.result: StepResult | None = None
+        self.step = -1
 
-    def step(self, states_msg: VehicleStates) -> list[StepResult]:
-        """One CMPC step; result k is vehicle k's command, all with the same (central) metrics."""
+    def begin_step(self, states_msg: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]:
+        """One CMPC step, decided at once (no deadline applies: nothing is waited for)."""
+        self.step = states_msg.step
+        self.result = self._solve_step(states_msg)
+        return []
+
+    def receive(self, msg: PlanMessage) -> None:
+        """CMPC has no neighbours: protocol messages are ignored."""
+
+    def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
+        return []
+
+    def abort_step(self, reason: str) -> list[PlanMessage]:
+        return []  # the step is decided within begin_step
+
+    def status(self) -> Status:
+        decided = self.result is not None
+        return Status(self.step, decided, "decided" if decided else "idle", 0, 0, (), ())
+
+    def neighbours_at(self, states: VehicleStates) -> tuple[int, ...]:
+        return ()
+
+    def _solve_step(self, states_msg: VehicleStates) -> StepResult:
         t0 = time.perf_counter_ns()
         states = np.asarray(states_msg.states, dtype=float)
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in range(self.n)])
-        if self._prev is None:
-            warm = None  # the OCP's default guess: along the references
-        else:
-            warm = []
-            for j in range(self.n):
-                prev = self._prev[j]
-                inputs = np.clip(np.vstack([prev[2:, SPEED:STEER + 1], prev[-1:, SPEED:STEER + 1]]),
-                                 self.model.input_lower, self.model.input_upper)
-                warm.append(self.model.rollout(states[j], inputs, self.dt_s))
-            warm = np.array(warm)
+        warm = None if self._prev is None else np.array(  # None: the OCP's default guess, along the references
+            [shifted_warm_start(self.model, states[j], self._prev[j], self.dt_s) for j in range(self.n)])
         res = self.ocp.solve(states, refs, np.ones(self.n), None, warm)
         feasible = res.success or self._plans_safe(res.states)
         if feasible:
@@ -61,19 +79,16 @@ class CentralController:
         else:
             plans = np.array([braking_plan(states[j], self.model, self.n_p, self.dt_s) for j in range(self.n)])
         self._prev = plans
-        compute_ns = time.perf_counter_ns() - t0
         dt_ns = int(round(self.dt_s * 1e9))
-        metrics = AgentMetrics(sender=CENTRAL_ID, step=states_msg.step, computation_time_ns=compute_ns,
+        metrics = AgentMetrics(sender=int(CENTRAL.wire), step=states_msg.step, computation_time_ns=time.perf_counter_ns() - t0,
                                solver_time_ns=int(res.solve_time_s * 1e9), sync_rounds=0, outer_iterations=1,
                                solver_failures=0 if res.success else 1, fallback=not feasible, deadline_missed=False,
                                inconsistency_m=0.0, neighbours=(), status="ok" if feasible else "infeasible")
-        out = []
-        for j in range(self.n):
-            cmd = Command(sender=CENTRAL_ID, step=states_msg.step, vehicle_id=j, start_time_ns=states_msg.sim_time_ns,
-                          dt_ns=dt_ns, inputs=plans[j, 1:, SPEED:STEER + 1].copy(), plan=plans[j].copy(),
-                          fallback=not feasible)
-            out.append(StepResult(command=cmd, metrics=metrics, plan=plans[j], copies={}))
-        return out
+        commands = tuple(Command(sender=int(CENTRAL.wire), step=states_msg.step, vehicle_id=j,
+                                 start_time_ns=states_msg.sim_time_ns, dt_ns=dt_ns,
+                                 inputs=plans[j, 1:, SPEED:STEER + 1].copy(), plan=plans[j].copy(),
+                                 fallback=not feasible) for j in range(self.n))
+        return StepResult(commands=commands, metrics=metrics, plans={j: plans[j] for j in range(self.n)}, copies={})
 
     def _plans_safe(self, plans: np.ndarray) -> bool:
         """An unconverged solution is still used if it passes the same check as synchronized plans."""

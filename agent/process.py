@@ -3,8 +3,8 @@
 It opens its own Zenoh session (client of the lab's router, multicast scouting off, explicit
 loopback endpoint), declares a liveliness token, subscribes to its vehicle's state key and to the
 per-link keys of its *current* coupling neighbours only (declared and undeclared as the graph
-changes), and runs the same :class:`agent.protocol.ScdmpcAgent` (or :class:`CentralController`)
-as ``scdmpc sim``. Callbacks only enqueue; the main thread does the work. The session is closed
+changes), and drives the same controller as ``scdmpc sim`` (:func:`agent.factory.make_controller`)
+through the one interface of :mod:`agent.controller`: no branch on which controller it is. Callbacks only enqueue; the main thread does the work. The session is closed
 on every exit path; SIGTERM and SIGINT end the process cleanly, and so does the death of the
 launcher (parent process).
 """
@@ -21,50 +21,40 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.cmpc import CentralController
-from agent.protocol import ScdmpcAgent, SolverBank, StepResult
+from agent.controller import Controller
+from agent.factory import make_controller
 from common import codec
 from common.errors import CodecError, ConfigError
-from common.graph import coupling_graph
 from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates
-from common.model import VehicleModel
+from common.nodes import CENTRAL, Node
 from common.runspec import RunSpec
 from common.transport import open_session, read_stamp, reliable_publisher, session_config, stamp_now
 
-INBOX_CAPACITY = 5000
-
 
 class AgentShell:
-    """Wires one agent (``agent_id`` >= 0) or the central controller (``agent_id`` None) to Zenoh."""
+    """Wires one controller (an SCDMPC agent or the central CMPC) to Zenoh."""
 
-    def __init__(self, spec: RunSpec, agent_id: int | None):
+    def __init__(self, spec: RunSpec, node: Node):
         self.spec, self.cfg = spec, spec.cfg
         self.keys = Keys(spec.run_id)
-        self.id = agent_id
-        self.name = "central" if agent_id is None else str(agent_id)
-        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_CAPACITY)
+        self.node = node
+        self.inbox: queue.Queue = queue.Queue(maxsize=self.cfg.lab.agent_inbox_capacity)
         self.dropped_inbox = 0
         self.malformed = 0
         self.stop = False
         self.parent_pid = os.getppid()
         self.link_subs: dict[int, Any] = {}
         self.subscription_changes = 0
-        paths = spec.scenario.paths(self.cfg)
-        model = VehicleModel(self.cfg.vehicle)
         t0 = time.perf_counter()
-        if agent_id is None:
-            self.central = CentralController(paths, self.cfg)
-            self.core = None
-        else:
-            bank = SolverBank(model, self.cfg)
-            bank.prebuild(min(spec.scenario.n, self.cfg.coupling.max_degree + 1))
-            self.core = ScdmpcAgent(agent_id, paths, self.cfg, bank)
+        self.core: Controller = make_controller(spec.controller, node, spec.scenario.paths(self.cfg), self.cfg)
         self.build_s = time.perf_counter() - t0
         self.period_ns = int(self.cfg.controller.dt_s * self.cfg.lab.time_scale * 1e9)
+        self._sent = True  # the current step's result has been sent (or there is no step yet)
+        self._recv_ns = 0
 
     def _say(self, text: str) -> None:
-        print(f"[agent {self.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
+        print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
     def _enqueue(self, kind: str, sample: Any) -> None:
         try:
@@ -78,13 +68,12 @@ class AgentShell:
         with open_session(cfg) as session:
             self.session = session
             k = self.keys
-            state_sub = session.declare_subscriber(k.state(self.name), lambda s: self._enqueue("state", s))
+            state_sub = session.declare_subscriber(k.state(self.node), lambda s: self._enqueue("state", s))
             alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), lambda s: self._enqueue("alive", s))
-            self.pub_plan = reliable_publisher(session, k.egress(self.id)) if self.id is not None else None
-            self.pub_metrics = reliable_publisher(session, k.metrics(self.name))
-            self.pub_cmd = {j: reliable_publisher(session, k.command(j))
-                            for j in ([self.id] if self.id is not None else range(self.spec.scenario.n))}
-            token = session.liveliness().declare_token(k.agent_alive(self.name))
+            self.pub_plan = reliable_publisher(session, k.egress(self.node)) if self.node.is_agent else None
+            self.pub_metrics = reliable_publisher(session, k.metrics(self.node))
+            self.pub_cmd = {j: reliable_publisher(session, k.command(j)) for j in self.core.vehicles}
+            token = session.liveliness().declare_token(k.agent_alive(self.node))
             self._say(f"up (solvers built in {self.build_s:.2f} s), connected to {self.spec.endpoint}")
             try:
                 self._loop()
@@ -117,15 +106,15 @@ class AgentShell:
 
     def _tick(self) -> None:
         """Let the protocol notice its deadline."""
-        if self.core is not None and self.core.result is None and self.core.step >= 0 and not self._sent:
-            waiting = self.core.waiting_for
-            phase = "sync" if not self.core.sync.done else "decision"
-            rnd = self.core.sync.round if phase == "sync" else self.core.decision.round
-            self._publish(self.core.advance(time.time_ns()))
-            if self.core.result is not None and self.core.result.metrics.deadline_missed:
-                self._say(f"step {self.core.step}: deadline passed while waiting for {waiting} "
-                          f"(outer {self.core.outer}, {phase} round {rnd})")
-            self._maybe_finish()
+        before = self.core.status()
+        if before.decided or before.step < 0 or self._sent:
+            return
+        self._publish(self.core.advance(time.time_ns()))
+        result = self.core.result
+        if result is not None and result.metrics.deadline_missed:
+            self._say(f"step {before.step}: deadline passed while waiting for {list(before.waiting_for)} "
+                      f"(outer {before.outer}, {before.phase} round {before.round})")
+        self._maybe_finish()
 
     def _on_state(self, key: str, payload: bytes, recv_ns: int, sent_ns: int | None = None) -> None:
         try:
@@ -136,33 +125,27 @@ class AgentShell:
             self.malformed += 1
             self._say(f"dropped a malformed state list on {key}: {exc}")
             return
-        last = self.core.step if self.core is not None else self._central_step
-        if msg.step <= last:
+        status = self.core.status()
+        if msg.step <= status.step:
             self.malformed += 1
-            self._say(f"ignored a stale or repeated state list of step {msg.step} (at step {last})")
+            self._say(f"ignored a stale or repeated state list of step {msg.step} (at step {status.step})")
             return
-        self._recv_ns = recv_ns
-        self._sent = False
-        if self.core is None:
-            self._central_step = msg.step
-            results = self.central.step(msg)
-            self._send_results(results, msg.step)
-            return
-        if self.core.result is None and self.core.step >= 0 and self.core.step < msg.step:
+        if not status.decided and status.step >= 0:
             self._publish(self.core.abort_step("superseded"))  # a newer state list came before this step ended
             self._maybe_finish()
-        cc = self.cfg.coupling
-        graph = coupling_graph(msg.states[:, :2], cc.radius_m, cc.max_degree, msg.controlled_mask())
-        self._subscribe(set(graph.neighbours(self.id)))  # before solving, so neighbours' messages find us
-        if self.cfg.lab.clock == "realtime" and (msg.step > 0 or not self.cfg.lab.untimed_first_step):
+        self._recv_ns = recv_ns
+        self._sent = False
+        self._subscribe(set(self.core.neighbours_at(msg)))  # before solving, so neighbours' messages find us
+        self._publish(self.core.begin_step(msg, self._deadline(msg.step, recv_ns, sent_ns)))
+        self._maybe_finish()
+
+    def _deadline(self, step: int, recv_ns: int, sent_ns: int | None) -> int:
+        if self.cfg.lab.clock == "realtime" and (step > 0 or not self.cfg.lab.untimed_first_step):
             # the deadline counts from when the lab sent the state list, less the WiFi delay it took, so
             # that the command (same link back, assumed as slow) still reaches the vehicle in its period
             sent = sent_ns if sent_ns is not None and sent_ns <= recv_ns else recv_ns
-            deadline = sent + int(self.period_ns * self.cfg.controller.deadline_fraction) - (recv_ns - sent)
-        else:  # the lab waits for us, but a lost message must not stall the fleet
-            deadline = recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)
-        self._publish(self.core.begin_step(msg, deadline))
-        self._maybe_finish()
+            return sent + int(self.period_ns * self.cfg.controller.deadline_fraction) - (recv_ns - sent)
+        return recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)  # the lab waits, but a lost message must not stall us
 
     def _subscribe(self, neighbours: set[int]) -> None:
         for q in list(self.link_subs):
@@ -170,7 +153,7 @@ class AgentShell:
                 self.link_subs.pop(q).undeclare()
                 self.subscription_changes += 1
         for q in sorted(neighbours - set(self.link_subs)):
-            self.link_subs[q] = self.session.declare_subscriber(self.keys.link(q, self.id),
+            self.link_subs[q] = self.session.declare_subscriber(self.keys.link(q, self.node),
                                                                 lambda s: self._enqueue("plan", s))
             self.subscription_changes += 1
 
@@ -189,44 +172,37 @@ class AgentShell:
             if self.malformed <= 3:
                 self._say(f"dropped a malformed message on {key}: {exc}")
             return
-        if self.core is None:
-            return
         self.core.receive(msg)
-        if self.core.result is None and msg.step == self.core.step:
+        status = self.core.status()
+        if not status.decided and msg.step == status.step:
             self._publish(self.core.advance(time.time_ns()))
             self._maybe_finish()
 
     def _on_lost(self, key: str) -> None:
         node = self.keys.node_of(key)
-        if self.core is None or node is None or not node.isdigit():
-            return
-        q = int(node)
-        if q in self.core.neighbours and self.core.result is None:
-            self._say(f"neighbour {q} is gone; falling back for step {self.core.step}")
+        status = self.core.status()
+        if node is not None and node.is_agent and node.vehicle in status.neighbours and not status.decided:
+            self._say(f"neighbour {node.vehicle} is gone; falling back for step {status.step}")
             self._publish(self.core.abort_step("neighbour lost"))
             self._maybe_finish()
 
     def _publish(self, messages: list[PlanMessage]) -> None:
         for m in messages:
-            self.pub_plan.put(codec.encode(m), attachment=stamp_now())
+            self.pub_plan.put(codec.encode(m), attachment=stamp_now())  # type: ignore[union-attr]
 
     def _maybe_finish(self) -> None:
-        if self.core is not None and self.core.result is not None and not self._sent:
-            self._send_results([self.core.result], self.core.step)
-
-    def _send_results(self, results: list[StepResult], step: int) -> None:
-        for r in results:
-            self.pub_cmd[r.command.vehicle_id].put(codec.encode(r.command), attachment=stamp_now())
+        """Send the step's commands and metrics once it is decided (once)."""
+        result = self.core.result
+        if result is None or self._sent:
+            return
+        for cmd in result.commands:
+            self.pub_cmd[cmd.vehicle_id].put(codec.encode(cmd), attachment=stamp_now())
         elapsed = time.time_ns() - self._recv_ns  # from receiving the state to sending the command
-        metrics = replace(results[0].metrics, computation_time_ns=int(elapsed))
+        metrics = replace(result.metrics, computation_time_ns=int(elapsed))
         self.pub_metrics.put(codec.encode(metrics), attachment=stamp_now())
         self._sent = True
         if metrics.status != "ok":
-            self._say(f"step {step}: {metrics.status}, fallback sent")
-
-    _sent = True
-    _recv_ns = 0
-    _central_step = -1
+            self._say(f"step {metrics.step}: {metrics.status}, fallback sent")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"agent: error: {exc}", file=sys.stderr)
         return 2
-    shell = AgentShell(spec, None if args.central else args.id)
+    shell = AgentShell(spec, CENTRAL if args.central else Node.agent(args.id))
 
     def on_signal(signum: int, _frame: Any) -> None:
         shell.stop = True

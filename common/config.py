@@ -189,11 +189,6 @@ class NetworkConfig:
         return {"wifi": d(self.wifi), "eth": d(self.eth), "links": {k: d(v) for k, v in self.links.items()},
                 "seed": self.seed}
 
-    def with_defaults(self, wifi: dict[str, float] | None = None, eth: dict[str, float] | None = None) -> NetworkConfig:
-        """A copy with some default settings replaced (command-line flags)."""
-        return replace(self, wifi=LinkSettings.parse(wifi or {}, "wifi", self.wifi),
-                       eth=LinkSettings.parse(eth or {}, "eth", self.eth))
-
 
 @dataclass(frozen=True)
 class LabConfig:
@@ -206,6 +201,10 @@ class LabConfig:
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
                                lo=0.01)
     untimed_first_step: bool = _f(True, "-", "real time: start the clock once every agent has answered step 0")
+    inbox_capacity: int = _f(20000, "messages", "the lab's inbox; samples beyond it are dropped and counted (inbox_full)",
+                             lo=100, hi=10_000_000)
+    agent_inbox_capacity: int = _f(5000, "messages", "each agent process's inbox; samples beyond it are dropped and counted",
+                                   lo=100, hi=10_000_000)
 
 
 @dataclass(frozen=True)

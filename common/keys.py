@@ -11,20 +11,34 @@ key                                    what
 ``P/agent/<i>/plan``                   agent i egress: protocol messages, to the fabric
 ``P/eth/<q>/<i>``                      fabric -> agent i: agent q's messages (Ethernet link q->i)
 ``P/agent/<i>/metrics``                agent i -> lab: per-step metrics
-``P/alive/agent/<i>``, ``P/alive/lab``  liveliness tokens
+``P/alive/agent/<i>``, ``P/alive/lab``  liveliness tokens (``<i>``: a vehicle id or ``central``)
 ``P/lab/control``                      launcher -> lab: start / stop
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
 ``P/lab/progress``                     lab -> launcher: progress (JSON)
 ``P/lab/truth``                        recorder only: ground-truth vehicle states
 ``P/lab/step``                         recorder only: the lab's record of each step (StepRecord)
+``<prefix>/replay/control``            replay tool: pause / resume / toggle / stop
 =====================================  =========================================================
+
+Nodes are :class:`common.nodes.Node` values; an ``int`` stands for the agent of that vehicle.
 """
 
 from __future__ import annotations
 
 import re
 
+from common.nodes import LAB, Node
+
 _RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def replay_control(prefix: str) -> str:
+    """The control key of a replay publishing under ``prefix`` (the run's prefix or ``--prefix``)."""
+    return f"{prefix}/replay/control"
+
+
+def _seg(node: Node | int) -> str:
+    return node.name if isinstance(node, Node) else str(Node.agent(node).vehicle)
 
 
 class Keys:
@@ -36,35 +50,41 @@ class Keys:
         self.run_id = run_id
         self.prefix = f"scdmpc/{run_id}"
 
-    def state(self, i: int | str) -> str:
-        return f"{self.prefix}/wifi/{i}/state"
+    def state(self, node: Node | int) -> str:
+        return f"{self.prefix}/wifi/{_seg(node)}/state"
 
-    def command(self, i: int) -> str:
-        return f"{self.prefix}/agent/{i}/command"
+    def command(self, vehicle: int) -> str:
+        return f"{self.prefix}/agent/{_seg(vehicle)}/command"
 
     def all_commands(self) -> str:
         return f"{self.prefix}/agent/*/command"
 
-    def egress(self, i: int) -> str:
-        return f"{self.prefix}/agent/{i}/plan"
+    def egress(self, node: Node | int) -> str:
+        return f"{self.prefix}/agent/{_seg(node)}/plan"
 
     def all_egress(self) -> str:
         return f"{self.prefix}/agent/*/plan"
 
-    def link(self, src: int, dst: int) -> str:
-        return f"{self.prefix}/eth/{src}/{dst}"
+    def link(self, src: Node | int, dst: Node | int) -> str:
+        return f"{self.prefix}/eth/{_seg(src)}/{_seg(dst)}"
 
-    def metrics(self, i: int | str) -> str:
-        return f"{self.prefix}/agent/{i}/metrics"
+    def all_links(self) -> str:
+        return f"{self.prefix}/eth/*/*"
+
+    def metrics(self, node: Node | int) -> str:
+        return f"{self.prefix}/agent/{_seg(node)}/metrics"
 
     def all_metrics(self) -> str:
         return f"{self.prefix}/agent/*/metrics"
 
-    def agent_alive(self, i: int | str) -> str:
-        return f"{self.prefix}/alive/agent/{i}"
+    def agent_alive(self, node: Node | int) -> str:
+        return f"{self.prefix}/alive/agent/{_seg(node)}"
 
     def all_agents_alive(self) -> str:
         return f"{self.prefix}/alive/agent/*"
+
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
 
     def lab_alive(self) -> str:
         return f"{self.prefix}/alive/lab"
@@ -84,23 +104,25 @@ class Keys:
     def step_record(self) -> str:
         return f"{self.prefix}/lab/step"
 
-    def node_of(self, key: str) -> str | None:
-        """The node name in ``P/agent/<node>/...`` or ``P/alive/agent/<node>`` (an id or ``central``)."""
+    def node_of(self, key: str) -> Node | None:
+        """The node in ``P/agent/<node>/...`` or ``P/alive/agent/<node>`` (an agent or the central one)."""
         rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
         parts = rest.split("/")
+        name = None
         if len(parts) >= 2 and parts[0] == "agent":
-            return parts[1]
-        if len(parts) == 3 and parts[:2] == ["alive", "agent"]:
-            return parts[2]
-        return None
+            name = parts[1]
+        elif len(parts) == 3 and parts[:2] == ["alive", "agent"]:
+            name = parts[2]
+        node = Node.parse(name) if name is not None else None
+        return node if node != LAB else None
 
     def agent_of(self, key: str) -> int | None:
-        """The agent id in ``P/agent/<i>/...`` or ``P/alive/agent/<i>`` keys, else None."""
+        """The vehicle id of the agent in ``P/agent/<i>/...`` or ``P/alive/agent/<i>`` keys, else None."""
         node = self.node_of(key)
-        return int(node) if node is not None and node.isdigit() else None
+        return node.vehicle if node is not None and node.is_agent else None
 
     def link_ends(self, key: str) -> tuple[int, int] | None:
-        """(src, dst) of a ``P/eth/<src>/<dst>`` key, else None."""
+        """(src, dst) vehicle ids of a ``P/eth/<src>/<dst>`` key, else None."""
         rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else ""
         parts = rest.split("/")
         if len(parts) == 3 and parts[0] == "eth" and parts[1].isdigit() and parts[2].isdigit():

@@ -14,18 +14,11 @@ import numpy as np
 
 from common.config import Config
 from common.geometry import colliding_pairs, pairwise_distances
-from common.messages import AgentMetrics
+from common.messages import AgentMetrics, StepRecord
 from common.model import SPEED
 from common.scenario import FleetReferences, ReferencePath, Scenario
 
-NO_AGENT = -2  # sender of the placeholder metrics of a step no agent answered in time
-
-
-def no_agent_metrics(step: int) -> AgentMetrics:
-    """What a step counts when no agent's metrics arrived in time: a deadline miss, nothing else."""
-    return AgentMetrics(sender=NO_AGENT, step=step, computation_time_ns=0, solver_time_ns=0, sync_rounds=0,
-                        outer_iterations=0, solver_failures=0, fallback=False, deadline_missed=True,
-                        inconsistency_m=0.0, status="no agent")
+NO_AGENT_STATUS = "no agent"  # the status of a step in which no agent's metrics counted
 
 
 @dataclass
@@ -67,9 +60,22 @@ class RunMetrics:
         yaw_err = np.abs((states[:, 2] - goals[:, 2] + np.pi) % (2 * np.pi) - np.pi)
         return (dist <= sc.goal_tolerance_m) & (yaw_err <= sc.goal_tolerance_rad)
 
+    def record(self, rec: StepRecord, counted: list[AgentMetrics], step_compute_ms: float | None = None) -> bool:
+        """Account one step from the lab's record of it and the metrics that counted in it (the lab, the
+        in-process simulation and the report all go through here); True when in formation after the step."""
+        dt_s = self.cfg.controller.dt_s
+        self.record_step(rec.step, rec.step * dt_s, rec.states, list(rec.substates), list(rec.plans), counted,
+                         step_compute_ms, deadline_missed=rec.deadline_missed)
+        return self.check_formation((rec.step + 1) * dt_s, rec.end_states)
+
     def record_step(self, step: int, t_s: float, states: np.ndarray, substates: list[np.ndarray],
-                    plans: list[np.ndarray], agent_metrics: list[AgentMetrics], step_compute_ms: float | None = None) -> None:
-        """One control step: states (N, 5) at its start, plant sub-step states after it, applied plans."""
+                    plans: list[np.ndarray], agent_metrics: list[AgentMetrics], step_compute_ms: float | None = None,
+                    deadline_missed: bool = False) -> None:
+        """One control step: states (N, 5) at its start, plant sub-step states after it, applied plans.
+
+        agent_metrics may be empty (no agent answered in time): the step then counts as a deadline
+        miss and as nothing else. deadline_missed: the lab saw an answer come late.
+        """
         self.steps += 1
         progress = self.refs.update(states, t_s)
         path_dev = [path.distance_to(states[j, :2]) for j, path in enumerate(self.paths)]
@@ -88,20 +94,21 @@ class RunMetrics:
                     collided = True
         self.collision_steps += collided
         d_safe = self.cfg.controller.safety_distance_m
-        coupled = {(min(m.sender, q), max(m.sender, q)) for m in agent_metrics for q in m.neighbours}
-        if all(m.sender < 0 for m in agent_metrics):  # the central controller couples every pair
+        if self.controller == "cmpc":  # the central controller couples every pair
             coupled = {(a, b) for a in range(len(plans)) for b in range(a + 1, len(plans))}
+        else:
+            coupled = {(min(m.sender, q), max(m.sender, q)) for m in agent_metrics for q in m.neighbours}
         conflicts = {(a, b) for a in range(len(plans)) for b in range(a + 1, len(plans))
                      if np.hypot(*(plans[a][1:, :2] - plans[b][1:, :2]).T).min() < d_safe - 1e-3}
         self.safety_violations += bool(conflicts & coupled)
         self.uncoupled_plan_conflicts += bool(conflicts - coupled)
-        comp = max(m.computation_time_ns for m in agent_metrics) * 1e-6
+        comp = max((m.computation_time_ns for m in agent_metrics), default=0) * 1e-6
         self.step_compute_ms.append(step_compute_ms if step_compute_ms is not None else comp)
-        self.step_solver_ms.append(max(m.solver_time_ns for m in agent_metrics) * 1e-6)
-        self.inconsistency.append(max(m.inconsistency_m for m in agent_metrics))
-        self.sync_rounds.append(max(m.sync_rounds for m in agent_metrics))
-        self.outer_iterations.append(max(m.outer_iterations for m in agent_metrics))
-        self.deadline_misses += any(m.deadline_missed for m in agent_metrics)
+        self.step_solver_ms.append(max((m.solver_time_ns for m in agent_metrics), default=0) * 1e-6)
+        self.inconsistency.append(max((m.inconsistency_m for m in agent_metrics), default=0.0))
+        self.sync_rounds.append(max((m.sync_rounds for m in agent_metrics), default=0))
+        self.outer_iterations.append(max((m.outer_iterations for m in agent_metrics), default=0))
+        self.deadline_misses += deadline_missed or not agent_metrics or any(m.deadline_missed for m in agent_metrics)
         self.fallbacks += sum(m.fallback for m in agent_metrics)
         self.solver_failures += sum(m.solver_failures for m in agent_metrics)
         self.per_step.append({"step": step, "t_s": t_s, "compute_ms": self.step_compute_ms[-1],
@@ -110,7 +117,7 @@ class RunMetrics:
                               "sync_rounds": self.sync_rounds[-1], "outer": self.outer_iterations[-1],
                               "inconsistency_m": self.inconsistency[-1],
                               "fallbacks": int(sum(m.fallback for m in agent_metrics)),
-                              "statuses": sorted({m.status for m in agent_metrics})})
+                              "statuses": sorted({m.status for m in agent_metrics}) or [NO_AGENT_STATUS]})
 
     def check_formation(self, t_s: float, states: np.ndarray) -> bool:
         reached = bool(self.at_goal(states).all())

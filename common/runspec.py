@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from common.config import Config, build_config
 from common.errors import ConfigError
+from common.files import write_atomic
 from common.scenario import Scenario
 
 
@@ -29,9 +29,7 @@ class RunSpec:
                            "out_dir": str(self.out_dir)}, indent=2)
 
     def write(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_json() + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        write_atomic(path, self.to_json() + "\n")
 
     @staticmethod
     def read(path: str | Path) -> RunSpec:

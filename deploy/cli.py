@@ -8,77 +8,34 @@ impossible parameters) with a one-line error on stderr and nothing written.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import time
 from pathlib import Path
-from typing import Any, NoReturn
 
 from common.config import Config, describe, load_config
 from common.errors import ConfigError, ScdmpcError
+from common.files import write_json_atomic
 from common.scenario import Scenario, formation, load_scenario
-
-EXIT_OK, EXIT_NOT_REACHED, EXIT_BAD_INPUT = 0, 1, 2
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line: ``scdmpc <cmd>: error: ...``."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a duration in seconds, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite duration in seconds, got {text!r}")
-    return value
-
-
-def _int_list(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out += list(range(_positive_int(lo), _positive_int(hi) + 1))
-        elif part:
-            out.append(_positive_int(part))
-    if not out:
-        raise argparse.ArgumentTypeError(f"expected a list like 2,4,8 or 1-5, got {text!r}")
-    return out
+from deploy.args import (
+    EXIT_BAD_INPUT,
+    EXIT_NOT_REACHED,
+    EXIT_OK,
+    OneLineParser,
+    integer,
+    positive_int,
+    seconds,
+)
+from deploy.progress import Progress
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """The options shared by ``sim`` and the fleet launcher."""
     p.add_argument("--controller", choices=("scdmpc", "cmpc"), default="scdmpc",
                    help="distributed SCDMPC or the centralized CMPC baseline (default: scdmpc)")
-    p.add_argument("--vehicles", type=_positive_int, default=None,
+    p.add_argument("--vehicles", type=positive_int, default=None,
                    help="number of vehicles of the random formation (default 4; with --scenario: must match the file)")
-    p.add_argument("--seed", type=_int, default=1, help="seed of the random start poses (default 1)")
+    p.add_argument("--seed", type=integer, default=1, help="seed of the random start poses (default 1)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file instead of the random formation")
-    p.add_argument("--duration", type=_seconds, default=None, help="simulated seconds (default: sim.duration_s = 40)")
+    p.add_argument("--duration", type=seconds, default=None, help="simulated seconds (default: sim.duration_s = 40)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file (see `scdmpc config`)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override one config setting, repeatable, e.g. --set controller.horizon_steps=12")
@@ -104,39 +61,6 @@ def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     return cfg, scenario
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-
-
-class Progress:
-    """A one-line progress display on stderr (only on a terminal, or every 10 % otherwise)."""
-
-    def __init__(self, label: str, enabled: bool):
-        self.label, self.enabled = label, enabled
-        self.tty = sys.stderr.isatty()
-        self.t0 = time.monotonic()
-        self.last_decile = -1
-
-    def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        elapsed = time.monotonic() - self.t0
-        if self.tty:
-            sys.stderr.write(f"\r{self.label}: step {done}/{total}  {elapsed:5.1f} s")
-            sys.stderr.flush()
-        else:
-            decile = int(10 * done / max(total, 1))
-            if decile != self.last_decile:
-                self.last_decile = decile
-                sys.stderr.write(f"{self.label}: step {done}/{total} ({elapsed:.1f} s)\n")
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\n")
 
 
 RESULT_KEYS = ("reached_formation", "time_to_formation_s", "collisions", "min_distance_m", "path_deviation_m",
@@ -172,7 +96,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from deploy.launch import network_overrides, run_fleet
+    from deploy.fleet.launch import network_overrides, run_fleet
 
     args.overrides = [*network_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
@@ -192,13 +116,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def cmd_netem(args: argparse.Namespace) -> int:
-    from deploy.launch import cmd_netem as run
+    from deploy.fleet.netem import cmd_netem as run
 
     return run(args)
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from deploy.info import cmd_info as run
+    from deploy.logs.info import cmd_info as run
 
     return run(args)
 
@@ -213,7 +137,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from deploy import bench
+    from deploy.study import bench
 
     return bench.main(args)
 
@@ -226,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim)
     p = sub.add_parser("launch", help="run the networked fleet: lab simulator + one process per agent over Zenoh")
     add_run_options(p)
-    from deploy.launch import add_launch_options
+    from deploy.fleet.launch import add_launch_options
 
     add_launch_options(p)
     p.set_defaults(func=cmd_launch)
@@ -241,22 +165,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", type=Path, help="a run.mcap file")
     p.set_defaults(func=cmd_info)
     p = sub.add_parser("experiment", help="a grid of runs (controllers x vehicles x seeds x delays): results.csv, table.md, figures")
-    from deploy import experiment
+    from deploy.study import experiment
 
     experiment.add_arguments(p)
     p.set_defaults(func=experiment.cmd_experiment)
     p = sub.add_parser("report", help="recompute a run's summary from its MCAP log; figures and an HTML page")
-    from deploy import report
+    from deploy.logs import report
 
     report.add_arguments(p)
     p.set_defaults(func=report.cmd_report)
     p = sub.add_parser("rerun", help="re-execute one agent offline on its recorded inputs and compare with the log")
-    from deploy import rerun
+    from deploy.logs import rerun
 
     rerun.add_arguments(p)
     p.set_defaults(func=rerun.cmd_rerun)
     p = sub.add_parser("replay", help="republish a run's MCAP log on Zenoh at the recorded timing (rate, filters, pause)")
-    from deploy import replay
+    from deploy.logs import replay
 
     replay.add_arguments(p)
     p.set_defaults(func=replay.cmd_replay)
@@ -264,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)
     p = sub.add_parser("bench", help="benchmarks (solver scaling, controller scaling)")
-    from deploy import bench
+    from deploy.study import bench
 
     bench.add_arguments(p)
     p.set_defaults(func=cmd_bench)

@@ -1,11 +1,14 @@
-"""In-process simulation: N agents (or the central controller) and the plant in one process.
+"""In-process simulation: the controllers and the lab core in one process, with an ideal network.
 
-Agents exchange the real message objects, encoded and decoded by the codec, through an in-memory
-bus, round by round. Each agent's computation is timed on its own, and a virtual clock per agent
-(its own compute time, plus waiting for the messages it needed) gives the time each agent would
-have taken on its own compute node with an ideal network: the per-step computation time of the
-distributed controller is the slowest agent's. Controller decisions are deterministic for a
-given seed; only the measured times vary between runs.
+The same :class:`~lab_sim.core.LabCore` as the lab process keeps the steps (state lists, commands
+to the plant, metrics, step records, formation check); the same controllers
+(:func:`agent.factory.make_controller`) decide them. Agents exchange the real message objects,
+encoded and decoded by the codec, through an in-memory bus, round by round; a message goes to
+every agent of its sender's sub-graph (its ``vehicle_ids``), as on the lab's fabric. Each
+controller's computation is timed on its own, and a virtual clock per controller (its own compute
+time, plus waiting for the messages it needed) gives the time each would have taken on its own
+compute node with an ideal network: a step's computation time is the slowest controller's.
+Controller decisions are deterministic for a given seed; only the measured times vary.
 """
 
 from __future__ import annotations
@@ -16,16 +19,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.cmpc import CentralController
-from agent.protocol import ScdmpcAgent, SolverBank, StepResult
+from agent.controller import Controller, StepResult
+from agent.factory import make_controller
+from agent.protocol import SolverBank
 from common import codec
 from common.config import Config
 from common.errors import ProtocolError
 from common.messages import PlanMessage, VehicleStates
 from common.metrics import RunMetrics
-from common.model import VehicleModel
+from common.nodes import CENTRAL, Node
 from common.scenario import Scenario
-from lab_sim.plant import Plant
+from lab_sim.core import LabCore
 
 
 @dataclass
@@ -37,44 +41,57 @@ class SimOutcome:
 
 
 class InProcessBus:
-    """Delivers each agent's messages to its current neighbours and keeps the virtual clocks."""
+    """Delivers each controller's messages to the agents of its sub-graph and keeps the virtual clocks."""
 
-    def __init__(self, agents: list[ScdmpcAgent]):
-        self.agents = agents
+    def __init__(self, controllers: list[Controller]):
+        self.controllers = controllers
+        self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
     def run_step(self, states_msg: VehicleStates) -> tuple[list[StepResult], list[float]]:
-        """Run one protocol step to completion; returns results and per-agent virtual times [ms]."""
+        """Run one protocol step to completion; returns results and per-controller virtual times [ms]."""
         payload = codec.encode(states_msg)
-        clock = [0] * len(self.agents)
+        clock = [0] * len(self.controllers)
         queue: list[tuple[int, bytes]] = []  # (virtual send time [ns], encoded message)
-        for a in self.agents:
+        for k, c in enumerate(self.controllers):
             t0 = time.perf_counter_ns()
-            out = a.begin_step(codec.decode(payload, VehicleStates))
-            clock[a.id] += time.perf_counter_ns() - t0
-            queue += [(clock[a.id], codec.encode(m)) for m in out]
-        while any(a.result is None for a in self.agents):
+            out = c.begin_step(codec.decode(payload, VehicleStates))
+            clock[k] += time.perf_counter_ns() - t0
+            queue += [(clock[k], codec.encode(m)) for m in out]
+        while any(c.result is None for c in self.controllers):
             if not queue:
-                waiting = {a.id: a.waiting_for for a in self.agents if a.result is None}
+                waiting = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
                 raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {waiting}")
             batch, queue = queue, []
             arrival: dict[int, int] = {}
             for stamp, raw in batch:
                 msg = codec.decode(raw, PlanMessage)
                 self.messages += 1
-                for dst in self.agents[msg.sender].neighbours:
-                    self.agents[dst].receive(msg)
-                    arrival[dst] = max(arrival.get(dst, 0), stamp)
-            for dst in sorted(arrival):
-                a = self.agents[dst]
-                if a.result is not None:
+                for dst in msg.vehicle_ids.tolist():
+                    k = self.by_vehicle.get(dst)
+                    if dst != msg.sender and k is not None:
+                        self.controllers[k].receive(msg)
+                        arrival[k] = max(arrival.get(k, 0), stamp)
+            for k in sorted(arrival):
+                c = self.controllers[k]
+                if c.result is not None:
                     continue
-                clock[dst] = max(clock[dst], arrival[dst])
+                clock[k] = max(clock[k], arrival[k])
                 t0 = time.perf_counter_ns()
-                out = a.advance()
-                clock[dst] += time.perf_counter_ns() - t0
-                queue += [(clock[dst], codec.encode(m)) for m in out]
-        return [a.result for a in self.agents], [c * 1e-6 for c in clock]  # type: ignore[misc]
+                out = c.advance()
+                clock[k] += time.perf_counter_ns() - t0
+                queue += [(clock[k], codec.encode(m)) for m in out]
+        return [c.result for c in self.controllers], [t * 1e-6 for t in clock]  # type: ignore[misc]
+
+
+def build_controllers(kind: str, scenario: Scenario, cfg: Config,
+                      solve_log: dict[int, list[float]] | None = None) -> list[Controller]:
+    """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank."""
+    paths = scenario.paths(cfg)
+    if kind == "cmpc":
+        return [make_controller(kind, CENTRAL, paths, cfg, solve_log=solve_log)]
+    bank = SolverBank.for_fleet(cfg, scenario.n, solve_log)  # same problems for every agent: built once per process
+    return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
 
 
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
@@ -84,42 +101,25 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
     progress(done_steps, total_steps) is called after every step; solve_log, if given, collects
     every OCP solve time [s] by number of vehicles in the OCP.
     """
-    paths = scenario.paths(cfg)
-    model = VehicleModel(cfg.vehicle)
-    dt_s = cfg.controller.dt_s
-    dt_ns = int(round(dt_s * 1e9))
-    plant = Plant(model, np.array(scenario.starts), dt_s / cfg.sim.plant_substeps, cfg.sim.command_timeout_s)
-    metrics = RunMetrics(cfg, scenario, paths, controller)
-    n_steps = int(round(cfg.sim.duration_s / dt_s))
-    if controller == "scdmpc":
-        bank = SolverBank(model, cfg, solve_log)  # agents share built solvers: same problems, built once per process
-        bank.prebuild(min(scenario.n, cfg.coupling.max_degree + 1))
-        agents = [ScdmpcAgent(i, paths, cfg, bank) for i in range(scenario.n)]
-        bus = InProcessBus(agents)
-    elif controller == "cmpc":
-        central = CentralController(paths, cfg, solve_log)
-    else:
+    if controller not in ("scdmpc", "cmpc"):
         raise ValueError(f"unknown controller {controller!r}")
-    trajectory = [plant.states.copy()]
-    for step in range(n_steps):
-        t_ns = step * dt_ns
-        states_msg = VehicleStates(sender="lab", step=step, sim_time_ns=t_ns, states=plant.states.copy())
-        if controller == "scdmpc":
-            results, clocks = bus.run_step(states_msg)
-            step_ms = max(clocks)
-        else:
-            results = central.step(states_msg)
-            step_ms = None
-        for r in results:
-            plant.apply(r.command, t_ns)
-        states_before = plant.states.copy()
-        substates = plant.advance(t_ns, dt_ns)
-        step_metrics = [r.metrics for r in results] if controller == "scdmpc" else [results[0].metrics]
-        metrics.record_step(step, step * dt_s, states_before, substates, [r.plan for r in results], step_metrics, step_ms)
-        trajectory.append(plant.states.copy())
+    core = LabCore(cfg, scenario, controller)
+    bus = InProcessBus(build_controllers(controller, scenario, cfg, solve_log))
+    for c in bus.controllers:
+        core.agent_up(c.node)
+    trajectory = [core.plant.states.copy()]
+    for step in range(core.n_steps):
+        states_msg = core.begin_step(step)
+        results, clocks = bus.run_step(states_msg)
+        for c, r in zip(bus.controllers, results):
+            for cmd in r.commands:
+                core.apply_command(cmd, states_msg.sim_time_ns)
+            core.add_metrics(c.node, r.metrics)
+        done = core.finish_step(core.advance_plant(), step_compute_ms=max(clocks))
+        trajectory.append(core.plant.states.copy())
         if progress:
-            progress(step + 1, n_steps)
-        if metrics.check_formation((step + 1) * dt_s, plant.states) and cfg.sim.stop_at_formation:
+            progress(step + 1, core.n_steps)
+        if done.over:
             break
-    return SimOutcome(summary=metrics.summary(scenario.seed), metrics=metrics, trajectory=np.array(trajectory),
-                      messages=bus.messages if controller == "scdmpc" else 0)
+    return SimOutcome(summary=core.metrics.summary(scenario.seed), metrics=core.metrics, trajectory=np.array(trajectory),
+                      messages=bus.messages)

@@ -21,14 +21,22 @@ import numpy as np
 
 from common.config import LINK_NAME, LinkSettings, NetworkConfig
 from common.errors import ConfigError
+from common.nodes import Node
 
 
-def wifi_link(i: int | str) -> str:
-    return f"wifi:{i}"
+def wifi_link(node: Node | int) -> str:
+    """The WiFi link of a vehicle's compute node; the central controller's state list uses ``wifi:0``'s settings."""
+    return f"wifi:{_vehicle(node)}"
 
 
-def eth_link(src: int, dst: int) -> str:
-    return f"eth:{src}->{dst}"
+def eth_link(src: Node | int, dst: Node | int) -> str:
+    return f"eth:{_vehicle(src)}->{_vehicle(dst)}"
+
+
+def _vehicle(node: Node | int) -> int:
+    if isinstance(node, Node):
+        return node.vehicle if node.is_agent else 0
+    return int(node)
 
 
 class NetworkModel:
@@ -38,6 +46,11 @@ class NetworkModel:
         self.cfg = cfg
         self._overrides = dict(cfg.links)
         self._rngs: dict[str, np.random.Generator] = {}
+
+    @property
+    def overrides(self) -> dict[str, LinkSettings]:
+        """The per-link settings in force (from the config and from :meth:`update`)."""
+        return dict(self._overrides)
 
     def settings(self, link: str) -> LinkSettings:
         if link in self._overrides:

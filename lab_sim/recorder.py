@@ -159,3 +159,25 @@ def scene_update(states: Any, plans: list[Any] | None, log_ns: int, length_m: fl
                                 "color": {"r": 1.0, "g": 0.6, "b": 0.1, "a": 1.0}, "colors": [], "indices": []}]
         entities.append(entity)
     return {"deletions": [], "entities": entities}
+
+
+def step_views(record: Any, metrics: Any, counted: list[Any], plans: list[Any], dt_s: float, length_m: float,
+               width_m: float, log_ns: int) -> tuple[dict, dict]:
+    """The two viewing messages of a finished step: ``/viz/scene`` and ``/viz/metrics`` (see the module docstring).
+
+    record: the step's StepRecord; metrics: the run's RunMetrics after the step; counted: the
+    AgentMetrics that counted; plans: the plans in force (None where a vehicle has none).
+    """
+    import math
+
+    last = metrics.per_step[-1]
+    scene = scene_update(record.end_states, [p[:, :2] if p is not None else None for p in plans], log_ns, length_m, width_m)
+    values = {
+        "step": record.step, "sim_time_s": record.step * dt_s,
+        "max_computation_time_ms": last["compute_ms"], "sync_rounds": last["sync_rounds"],
+        "outer_iterations": last["outer"],
+        "min_distance_m": metrics.min_distance_m if math.isfinite(metrics.min_distance_m) else None,
+        "path_deviation_m": last["path_dev_m"], "speed_deviation_mps": last["speed_dev_mps"],
+        "computation_time_ms": {str(m.sender): m.computation_time_ns * 1e-6 for m in counted},
+        "deadline_misses": metrics.deadline_misses, "fallbacks": metrics.fallbacks}
+    return scene, values

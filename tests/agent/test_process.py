@@ -5,6 +5,7 @@ import time
 from agent.process import AgentShell
 from common.config import build_config
 from common.keys import Keys
+from common.nodes import Node
 from common.runspec import RunSpec
 from common.scenario import formation
 from common.transport import endpoint, free_tcp_port, open_session, session_config
@@ -26,7 +27,7 @@ def test_subscriptions_follow_the_neighbour_set(tmp_path):
     keys = Keys(spec.run_id)
     with open_session(session_config("router", listen=[endpoint(port)])) as router:
         pubs = {q: router.declare_publisher(keys.link(q, 0)) for q in (1, 2, 3)}
-        shell = AgentShell(spec, 0)
+        shell = AgentShell(spec, Node.agent(0))
         with open_session(session_config("client", connect=[spec.endpoint])) as client:
             shell.session = client
             shell._subscribe({1, 2})

@@ -9,8 +9,8 @@ import os
 import pytest
 
 from deploy.cli import main
-from deploy.experiment import RunParams
-from deploy.results import FIXED_COLUMNS
+from deploy.study.experiment import RunParams
+from deploy.study.results import FIXED_COLUMNS
 
 SUMMARY_KEYS_DOC = "docs/summary.md"
 

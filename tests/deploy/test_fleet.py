@@ -23,9 +23,9 @@ from common.runspec import RunSpec
 from common.scenario import formation
 from common.transport import open_session, session_config
 from deploy.cli import main as cli_main
+from deploy.fleet.launch import run_fleet
 from deploy.inprocess import simulate
-from deploy.launch import run_fleet
-from deploy.mcaplog import read_log
+from deploy.logs.reader import read_log
 
 pytestmark = pytest.mark.xdist_group("fleet")  # one fleet at a time: 2 cores
 

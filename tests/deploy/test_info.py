@@ -5,8 +5,8 @@ import pytest
 from common.config import build_config
 from common.scenario import formation
 from deploy.cli import main
-from deploy.launch import run_fleet
-from deploy.mcaplog import read_log
+from deploy.fleet.launch import run_fleet
+from deploy.logs.reader import read_log
 
 pytestmark = pytest.mark.xdist_group("fleet")
 

@@ -22,14 +22,15 @@ from common import codec
 from common.config import build_config
 from common.keys import Keys
 from common.messages import AgentMetrics, PlanMessage, StepRecord, VehicleStates
+from common.nodes import Node
 from common.scenario import Scenario, formation
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
 from deploy.cli import main
-from deploy.launch import run_fleet
-from deploy.mcaplog import read_log
-from deploy.replay import ReplaySchedule
-from deploy.report import compare, open_run_log, recompute
-from deploy.rerun import rerun
+from deploy.fleet.launch import run_fleet
+from deploy.logs.reader import open_run_log, read_log
+from deploy.logs.replay import ReplaySchedule
+from deploy.logs.report import compare, recompute
+from deploy.logs.rerun import rerun
 from lab_sim.recorder import McapRecorder
 
 pytestmark = pytest.mark.xdist_group("fleet")
@@ -92,7 +93,7 @@ def test_rerun_of_a_real_time_run(realtime_run):
     out, _summary = realtime_run
     log = open_run_log(out / "run.mcap")
     for agent in range(3):
-        result = rerun(log, agent)
+        result = rerun(log, Node.agent(agent))
         assert result.divergence is None, result.divergence
         assert result.steps_compared > 10
 
@@ -261,7 +262,7 @@ def test_report_figures_data_on_a_hand_built_log(tmp_path, capsys):
     assert np.allclose(path_dev[:, 0], 0.0, atol=1e-6) and np.allclose(path_dev[:, 1], 0.1, atol=1e-6)
     assert r.summary["path_deviation_m"] == pytest.approx((0.0 + 0.1 * 10) / 2, abs=1e-5)
     assert r.summary["steps"] == 10 and r.summary["min_distance_m"] == pytest.approx(1.1)
-    comp = {s: [r.agent_metrics[k][s].computation_time_ns / 1e6 for k in range(10)] for s in (0, 1)}
+    comp = {s: [r.agent_metrics[k][Node.agent(s)].computation_time_ns / 1e6 for k in range(10)] for s in (0, 1)}
     assert comp[1] == [2.0 * (k + 1) for k in range(10)]
     assert r.summary["max_computation_time_ms"] == pytest.approx(20.0)
     assert r.link_delays_ms == {"eth:0->1": [5.0] * 10}

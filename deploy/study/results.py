@@ -11,6 +11,7 @@ otherwise; its summary is there), ``failed`` (no summary: see its ``run.log``) o
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from collections import defaultdict
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from common.files import write_atomic
 from deploy.plotting import pyplot, save
 
 FIXED_COLUMNS = ("run_id", "status", "exit_status", "wall_s", "controller", "vehicles", "seed", "eth_delay_ms",
@@ -73,18 +75,12 @@ def columns(rows: list[dict[str, Any]]) -> list[str]:
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     cols = columns(rows)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r.get(k) is None else r.get(k) for k in cols})
-    tmp.replace(path)
-
-
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: "" if r.get(k) is None else r.get(k) for k in cols})
+    write_atomic(path, buf.getvalue())
 
 
 def _floats(rows: list[dict[str, Any]], key: str) -> list[float]:
@@ -286,4 +282,4 @@ def write_outputs(out: Path, rows: list[dict[str, Any]], spec: Any, with_figures
     if with_figures and any(r["status"] in ("reached", "not_reached") for r in rows):
         paths = figures(out, rows)
         text += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in paths) + "\n"
-    (out / "table.md").write_text(text, encoding="utf-8")
+    write_atomic(out / "table.md", text)

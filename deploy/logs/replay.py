@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
-import json
 import queue
 import select
 import signal
@@ -35,8 +34,10 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
+from common.files import write_json_atomic
+from common.keys import replay_control
 from common.transport import STAMP, endpoint, free_tcp_port, open_session, reliable_publisher, session_config
-from deploy.mcaplog import LogError, LogMessage
+from deploy.logs.reader import LogError, LogMessage, open_run_log
 
 REPLAYED_LINKS = ("eth", "wifi", "sim")
 
@@ -195,8 +196,6 @@ def _validate(args: argparse.Namespace) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from deploy.report import open_run_log
-
     _validate(args)
     try:
         log = open_run_log(args.log)
@@ -212,7 +211,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print("scdmpc replay: error: no message matches (check --topics and --start-offset)", file=sys.stderr)
         return 2
     prefix = args.prefix or run_prefix
-    control_key = f"{prefix}/replay/control"
+    control_key = replay_control(prefix)
     if args.connect:
         cfg = session_config("client", connect=[args.connect])
         where = args.connect
@@ -251,6 +250,5 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"replay: {'stopped' if stats['stopped'] else 'done'}: {stats['messages']} messages published, "
           f"lateness p50 {stats['lateness_ms_p50']:.3f} ms, p99 {stats['lateness_ms_p99']:.3f} ms", flush=True)
     if args.stats:
-        args.stats.write_text(json.dumps({**stats, "rate": args.rate, "log_duration_s": schedule.duration_ns / 1e9},
-                                         indent=2) + "\n")
+        write_json_atomic(args.stats, {**stats, "rate": args.rate, "log_duration_s": schedule.duration_ns / 1e9})
     return 0

@@ -9,7 +9,7 @@ from collections import defaultdict
 from datetime import UTC, datetime
 from pathlib import Path
 
-from deploy.mcaplog import LogError, read_log
+from deploy.logs.reader import LogError, read_log
 
 
 def _stamp(ns: int) -> str:

@@ -20,7 +20,6 @@ compute node. Report medians and p99; the machine is shared and noisy.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,16 +28,21 @@ from pathlib import Path
 import numpy as np
 
 from common.config import load_config
+from common.files import write_json_atomic
+from common.keys import replay_control
 from common.scenario import formation
+from deploy import inprocess
+from deploy.args import int_list
+from deploy.fleet.launch import Fleet
+from deploy.logs.reader import open_run_log
+from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from deploy.cli import _int_list
-
     p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay"), help="what to measure")
-    p.add_argument("--vehicles", type=_int_list, default=None,
+    p.add_argument("--vehicles", type=int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
-    p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
+    p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds per run (default: config)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
@@ -66,8 +70,6 @@ def _stats(times_s: list[float]) -> dict:
 
 
 def _solve_rows(args: argparse.Namespace, counts: list[int], controller: str, full_coupling: bool) -> list[dict]:
-    from deploy import inprocess
-
     rows = []
     for n in counts:
         overrides = list(args.overrides)
@@ -95,8 +97,6 @@ def bench_cmpc(args: argparse.Namespace) -> list[dict]:
 
 
 def bench_scaling(args: argparse.Namespace) -> list[dict]:
-    from deploy import inprocess
-
     rows = []
     for n in args.vehicles or [8, 16]:
         overrides = list(args.overrides)
@@ -119,8 +119,6 @@ def bench_scaling(args: argparse.Namespace) -> list[dict]:
 
 def _messages_per_agent_step(n: int) -> float:
     """Protocol messages one agent sends per step in closed loop (measured on the in-process sim)."""
-    from deploy import inprocess
-
     short = load_config(None, ["sim.duration_s=4"])
     out = inprocess.simulate(formation(n, 1, short), short, "scdmpc")
     return out.messages / out.summary["steps"] / n
@@ -145,7 +143,6 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
         session_config,
         stamp_now,
     )
-    from deploy.launch import Fleet
 
     rows = []
     for n in args.vehicles or [16]:
@@ -174,7 +171,7 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
                         with lock:
                             added.append((time.time_ns() - sent - delay_ns) / 1e6)
 
-                sub = s.declare_subscriber(f"{keys.prefix}/eth/*/*", on_link)
+                sub = s.declare_subscriber(keys.all_links(), on_link)
                 pubs = [reliable_publisher(s, keys.egress(i)) for i in range(n)]
                 reliable_put(s, keys.control(), b"start")
                 time.sleep(0.5)
@@ -219,8 +216,6 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _matrix_run(job: tuple) -> dict:
-    from deploy import inprocess
-
     n, seed, controller, config, overrides = job
     cfg = load_config(config, overrides)
     return inprocess.simulate(formation(n, seed, cfg), cfg, controller).summary
@@ -270,8 +265,6 @@ def bench_replay(args: argparse.Namespace) -> list[dict]:
 
     from common.errors import ConfigError
     from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
-    from deploy.replay import ReplaySchedule
-    from deploy.report import open_run_log
 
     if args.log is None or not args.log.is_file():
         raise ConfigError("bench replay: give --log RUN.mcap (a recorded fleet run)")
@@ -292,12 +285,12 @@ def bench_replay(args: argparse.Namespace) -> list[dict]:
                 raise ConfigError(f"bench replay: the replay did not start: {first.strip()}")
             with open_session(session_config("client", connect=[ep])) as s:
                 def on_sample(sample: object, got: list[int] = got) -> None:
-                    if not str(sample.key_expr).endswith("/replay/control"):  # type: ignore[attr-defined]
+                    if str(sample.key_expr) != replay_control("bench/replay"):  # type: ignore[attr-defined]
                         got.append(time.monotonic_ns())
 
                 sub = s.declare_subscriber("bench/replay/**", on_sample)
                 time.sleep(0.5)  # the subscription reaches the router
-                reliable_put(s, "bench/replay/replay/control", b"resume")
+                reliable_put(s, replay_control("bench/replay"), b"resume")
                 proc.wait(timeout=schedule.duration_ns / 1e9 / rate + 60)
                 time.sleep(0.3)
                 sub.undeclare()
@@ -333,5 +326,5 @@ def main(args: argparse.Namespace) -> int:
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")
     print(_markdown(rows))
     if args.json:
-        args.json.write_text(json.dumps({"command": cmd, "pinned": pinned, "rows": rows}, indent=2) + "\n")
+        write_json_atomic(args.json, {"command": cmd, "pinned": pinned, "rows": rows})
     return 0

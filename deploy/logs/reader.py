@@ -1,6 +1,7 @@
-"""Reading a run's MCAP log: the one place that opens logs (tests, info, report, replay).
+"""Reading a run's MCAP log: the one place that opens logs (tests, info, report, rerun, replay, bench).
 
-:func:`read_log` yields :class:`LogMessage` records with the channel's topic, encoding and
+:func:`open_run_log` reads a log and checks its run metadata into a :class:`RunLog` (config,
+scenario, keys, messages); :func:`read_log` yields :class:`LogMessage` records with the channel's topic, encoding and
 metadata, the stamps, the raw bytes and (for msgpack channels) the decoded message or the decode
 error. A log whose writer was killed has no summary section; it is then read sequentially up to
 the last complete record and :attr:`LogInfo.truncated` says so.
@@ -19,7 +20,12 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from common import codec
-from common.errors import CodecError, ScdmpcError
+from common.config import Config, build_config
+from common.errors import CodecError, ConfigError, ScdmpcError
+from common.keys import Keys
+from common.messages import SCHEMA_VERSION
+from common.scenario import Scenario
+from lab_sim.recorder import RECORDER_SCHEMA_VERSION
 
 
 class LogError(ScdmpcError):
@@ -123,3 +129,51 @@ def read_log(path: str | Path, decode: bool = True) -> tuple[LogInfo, list[LogMe
     if info.truncated:
         out.sort(key=lambda m: m.log_ns)
     return info, out
+
+
+@dataclass
+class RunLog:
+    """A log read and checked: config, scenario, keys, and the messages in log order."""
+
+    path: Path
+    cfg: Config
+    scenario: Scenario
+    controller: str
+    clock: str
+    time_scale: float
+    keys: Keys
+    messages: list[LogMessage]
+    truncated: bool
+    notes: list[str] = field(default_factory=list)
+
+
+def open_run_log(path: Path) -> RunLog:
+    """Read a run log and its metadata; raise LogError saying what is wrong or missing."""
+    info, msgs = read_log(path)
+    run = info.metadata.get("scdmpc.run")
+    if not msgs and not run:
+        raise LogError(f"{path}: the log holds no messages and no run metadata (empty or cut before the first record)")
+    if run is None:
+        raise LogError(f"{path}: no scdmpc.run metadata: not a log written by the lab simulator")
+    version = run.get("recorder_schema", "?")
+    if not version.isdigit() or int(version) > int(RECORDER_SCHEMA_VERSION):
+        raise LogError(f"{path}: recorder schema {version}, this build reads up to {RECORDER_SCHEMA_VERSION}: "
+                       f"use a newer scdmpc")
+    try:
+        cfg = build_config(json.loads(run["config"]), [])
+        scenario = Scenario.from_dict(json.loads(run["scenario"]))
+        keys = Keys(run["run_id"])
+        controller, clock, time_scale = run["controller"], run["clock"], float(run["time_scale"])
+    except (KeyError, ValueError, TypeError, ConfigError) as exc:
+        raise LogError(f"{path}: the run metadata is incomplete or invalid ({type(exc).__name__}: {exc})") from None
+    notes = []
+    newer = [m for m in msgs if m.error and "schema version" in m.error]
+    if newer:
+        notes.append(f"{len(newer)} messages of another message schema than {SCHEMA_VERSION} were skipped "
+                     f"(first: {newer[0].topic}: {newer[0].error})")
+    bad = [m for m in msgs if m.error and m not in newer]
+    if bad:
+        notes.append(f"{len(bad)} recorded messages could not be decoded (first: {bad[0].topic}: {bad[0].error})")
+    if info.truncated:
+        notes.append("the log is TRUNCATED (its writer did not finish): results cover what it holds")
+    return RunLog(path, cfg, scenario, controller, clock, time_scale, keys, msgs, info.truncated, notes)

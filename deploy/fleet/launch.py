@@ -1,4 +1,4 @@
-"""``scdmpc launch``: start, watch and stop a fleet; ``scdmpc netem``: change a running fleet's links.
+"""``scdmpc launch``: start, watch and stop a fleet (``scdmpc netem`` is :mod:`deploy.fleet.netem`).
 
 The launcher starts the lab simulator (which hosts the Zenoh router), waits for its liveliness
 token, starts one agent process per vehicle (or the central CMPC process), waits for every
@@ -27,12 +27,15 @@ from typing import Any
 
 from common.config import Config
 from common.errors import ConfigError, ScdmpcError
+from common.files import write_json_atomic
 from common.keys import Keys
+from common.nodes import CENTRAL, controller_nodes
 from common.runspec import RunSpec
 from common.scenario import Scenario
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
+from deploy.progress import Progress
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 GRACE_S = 5.0
 
 
@@ -82,13 +85,14 @@ class Fleet:
         self._spawn("lab", "lab", None, "lab_sim", [])
 
     def start_agents(self) -> list[str]:
-        if self.spec.controller == "cmpc":
-            self._spawn("central", "central", "central", "agent", ["--central"])
-            return ["central"]
+        """One process per controller node; returns their names (``agent-<i>`` or ``central``)."""
         names = []
-        for i in range(self.spec.scenario.n):
-            self._spawn(f"agent-{i}", "agent", i, "agent", ["--id", str(i)])
-            names.append(f"agent-{i}")
+        for node in controller_nodes(self.spec.controller, self.spec.scenario.n):
+            if node == CENTRAL:
+                self._spawn("central", "central", "central", "agent", ["--central"])
+            else:
+                self._spawn(f"agent-{node.vehicle}", "agent", node.vehicle, "agent", ["--id", str(node.vehicle)])
+            names.append(list(self.procs)[-1])
         return names
 
     def check_children(self) -> None:
@@ -115,7 +119,7 @@ class Fleet:
             with contextlib.suppress(queue.Full):
                 self.events.put_nowait(("alive", str(sample.key_expr), str(sample.kind)))
 
-        sub = session.liveliness().declare_subscriber(f"{self.keys.prefix}/alive/**", on_token, history=True)
+        sub = session.liveliness().declare_subscriber(self.keys.all_alive(), on_token, history=True)
         try:
             deadline = time.monotonic() + timeout_s
             while missing:
@@ -203,25 +207,6 @@ def network_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
-class Progress:
-    def __init__(self, quiet: bool):
-        self.quiet, self.tty, self.last = quiet, sys.stderr.isatty(), -1
-        self.t0 = time.monotonic()
-
-    def show(self, info: dict) -> None:
-        if self.quiet:
-            return
-        done, total = int(info.get("step", 0)), max(int(info.get("total", 1)), 1)
-        elapsed = time.monotonic() - self.t0
-        lost = f", lost: {', '.join(info['lost'])}" if info.get("lost") else ""
-        if self.tty:
-            sys.stderr.write(f"\rfleet: step {done}/{total}  {elapsed:5.1f} s{lost}   ")
-            sys.stderr.flush()
-        elif int(10 * done / total) != self.last:
-            self.last = int(10 * done / total)
-            sys.stderr.write(f"fleet: step {done}/{total} ({elapsed:.1f} s){lost}\n")
-
-
 def _raise_interrupt(*_: Any) -> None:
     raise KeyboardInterrupt
 
@@ -253,7 +238,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     if timeout_s is None:
         timeout_s = 120 + cfg.sim.duration_s * (cfg.lab.time_scale if cfg.lab.clock == "realtime" else 6.0)
     fleet = Fleet(spec, out, quiet)
-    progress = Progress(quiet)
+    progress = Progress("fleet", not quiet)
     interrupted = False
     error: str | None = None
     in_main_thread = threading.current_thread() is threading.main_thread()
@@ -267,7 +252,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
             keys = Keys(spec.run_id)
             fleet.wait_alive(session, [keys.lab_alive()], cfg.lab.ready_timeout_s, "lab")
             names = fleet.start_agents()
-            tokens = [keys.agent_alive("central")] if controller == "cmpc" else [keys.agent_alive(i) for i in range(scenario.n)]
+            tokens = [keys.agent_alive(node) for node in controller_nodes(controller, scenario.n)]
             fleet.wait_alive(session, tokens, cfg.lab.ready_timeout_s, "agents")
             fleet.say(f"{len(names)} agent process(es) up; starting")
             if on_started is not None:
@@ -294,8 +279,10 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
                         kind, info, *_ = fleet.events.get(timeout=0.1)
                     except queue.Empty:
                         continue
-                    if kind == "progress":
-                        progress.show(info)
+                    if kind == "progress" and isinstance(info, dict):
+                        lost = info.get("lost") or []
+                        progress(int(info.get("step", 0)), max(int(info.get("total", 1)), 1),
+                                 f", lost: {', '.join(map(str, lost))}" if lost else "")
                         for ident, step in kills or []:
                             proc = fleet.procs[f"agent-{ident}"]
                             if info.get("step", 0) >= step and proc.poll() is None:
@@ -312,8 +299,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     except FleetError as exc:
         error = str(exc)
     finally:
-        if not quiet and progress.tty:
-            sys.stderr.write("\n")
+        progress.close()
         statuses = fleet.shutdown()
         if in_main_thread:
             signal.signal(signal.SIGTERM, old_handler)
@@ -327,9 +313,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     summary["memory_mb"] = fleet.memory
     if error:
         summary["error"] = error
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, out / "summary.json")
+    write_json_atomic(out / "summary.json", summary)
     if interrupted:
         raise KeyboardInterrupt
     if error:
@@ -349,31 +333,3 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop the run after this many wall seconds")
     p.add_argument("--kill-agent", dest="kills", type=parse_kill, action="append", default=[], metavar="ID@STEP",
                    help="fault injection: SIGKILL agent ID's process at step STEP (repeatable)")
-
-
-def cmd_netem(args: argparse.Namespace) -> int:
-    spec = RunSpec.read(args.run / "run_spec.json")
-    keys = Keys(spec.run_id)
-    if args.target == "show":
-        request: dict[str, Any] = {"target": "show"}
-    else:
-        request = {"target": args.target}
-        for name in ("delay_ms", "jitter_ms", "loss"):
-            value = getattr(args, name)
-            if value is not None:
-                request[name] = value
-        if len(request) == 1:
-            raise ConfigError("netem: give at least one of --delay, --jitter, --loss")
-    with open_session(session_config("client", connect=[spec.endpoint])) as session:
-        replies = list(session.get(keys.netem(), payload=json.dumps(request).encode(), timeout=5.0))
-    answers = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
-    if not answers:
-        print(f"scdmpc netem: error: no lab answered on {spec.endpoint} (is the run {spec.run_id} still going?)",
-              file=sys.stderr)
-        return 1
-    answer = answers[0]
-    if not answer.get("ok"):
-        print(f"scdmpc netem: error: {answer.get('error')}", file=sys.stderr)
-        return 2
-    print(json.dumps({k: v for k, v in answer.items() if k != "ok"}, indent=2))
-    return 0

@@ -7,7 +7,7 @@ a finished run (a run that crashed is tried again). Up to ``--jobs`` runs go in 
 end (and on Ctrl-C, for what is finished) the results are collected into ``DIR/results.csv`` (one
 row per run: parameters, status and every summary key, nested keys joined with dots),
 ``DIR/table.md`` (means and spread per setting) and the figures (``DIR/fig_*.png``), see
-:mod:`deploy.results`.
+:mod:`deploy.study.results`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
-from deploy.launch import PROJECT_ROOT, child_env
+from common.files import write_atomic, write_json_atomic
+from deploy.args import int_list, positive_int, seconds
+from deploy.fleet.launch import PROJECT_ROOT, child_env
+from deploy.study import results
 
 NETWORK_AXES = ("eth_delay_ms", "eth_jitter_ms", "wifi_delay_ms", "wifi_jitter_ms", "loss")
 NETWORK_FLAGS = {"eth_delay_ms": "--eth-delay", "eth_jitter_ms": "--eth-jitter", "wifi_delay_ms": "--wifi-delay",
@@ -110,16 +113,14 @@ def _controllers(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from deploy.cli import _int_list, _positive_int, _seconds
-
-    p.add_argument("--vehicles", type=_int_list, default=[2, 4, 6, 8], help="vehicle counts, e.g. 2,4,8 or 2-6 (default 2,4,6,8)")
-    p.add_argument("--seeds", type=_int_list, default=[1, 2, 3], help="seeds, e.g. 1-10 (default 1-3)")
+    p.add_argument("--vehicles", type=int_list, default=[2, 4, 6, 8], help="vehicle counts, e.g. 2,4,8 or 2-6 (default 2,4,6,8)")
+    p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="seeds, e.g. 1-10 (default 1-3)")
     p.add_argument("--controllers", type=_controllers, default=("cmpc", "scdmpc"), help="default cmpc,scdmpc")
     p.add_argument("--runtime", choices=("inprocess", "fleet"), default="inprocess",
                    help="inprocess: `scdmpc sim` per run (default); fleet: `scdmpc launch` per run (MCAP log kept)")
-    p.add_argument("--jobs", type=_positive_int, default=None,
+    p.add_argument("--jobs", type=positive_int, default=None,
                    help="runs in parallel (default: the core count in-process, 1 for the fleet)")
-    p.add_argument("--duration", type=_seconds, default=None, help="simulated seconds per run (default sim.duration_s)")
+    p.add_argument("--duration", type=seconds, default=None, help="simulated seconds per run (default sim.duration_s)")
     p.add_argument("--config", type=Path, default=None, help="config TOML for every run")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config override for every run (repeatable)")
@@ -130,7 +131,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("simulated", "realtime"), default=None,
                    help="fleet runtime: lab clock (default simulated; delays only change decisions in realtime)")
     p.add_argument("--time-scale", type=float, default=None, help="fleet runtime, realtime clock: wall s per simulated s")
-    p.add_argument("--timeout", type=_seconds, default=None, help="fleet runtime: wall seconds per run before it is stopped")
+    p.add_argument("--timeout", type=seconds, default=None, help="fleet runtime: wall seconds per run before it is stopped")
     p.add_argument("--out", type=Path, required=True, help="experiment directory (created; resumed if it exists)")
     p.add_argument("--no-figures", action="store_true", help="write results.csv and table.md only")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -209,7 +210,7 @@ class Runner:
     def _start(self, run: RunParams) -> None:
         run_dir = self.out / "runs" / run.run_id
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "params.json").write_text(json.dumps(asdict(run), indent=2) + "\n")
+        write_json_atomic(run_dir / "params.json", asdict(run))
         log = open(run_dir / "run.log", "wb")  # noqa: SIM115 - closed when the run ends
         proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=self.env, cwd=str(PROJECT_ROOT),
@@ -225,7 +226,7 @@ class Runner:
             del self.running[run_id]
             run_dir = self.out / "runs" / run_id
             wall = time.monotonic() - t0
-            (run_dir / "exit_status").write_text(f"{code} {wall:.3f}\n")
+            write_atomic(run_dir / "exit_status", f"{code} {wall:.3f}\n")
             done += 1
             if is_finished(run_dir):
                 s = json.loads((run_dir / "summary.json").read_text())
@@ -266,14 +267,12 @@ class Runner:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from deploy import results
-
     spec = spec_from_args(args)
     _validate_first(spec)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     spec_file = out / "experiment.json"
-    spec_file.write_text(json.dumps(asdict(spec), indent=2) + "\n")
+    write_json_atomic(spec_file, asdict(spec))
     grid = spec.grid()
     todo = [r for r in grid if not is_finished(out / "runs" / r.run_id)]
     jobs = args.jobs or ((os.cpu_count() or 1) if spec.runtime == "inprocess" else 1)

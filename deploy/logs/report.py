@@ -23,20 +23,20 @@ import json
 import math
 import sys
 from collections import defaultdict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from common.config import Config, build_config
 from common.errors import ConfigError
-from common.keys import Keys
-from common.messages import SCHEMA_VERSION, AgentMetrics, StepRecord
-from common.metrics import RunMetrics, no_agent_metrics
-from common.scenario import Scenario
-from deploy.mcaplog import LogError, LogMessage, read_log
+from common.files import write_atomic, write_json_atomic
+from common.messages import AgentMetrics, StepRecord
+from common.metrics import RunMetrics
+from common.nodes import Node
+from deploy.logs.reader import LogError, RunLog, open_run_log
 from deploy.plotting import pyplot, save
+from lab_sim.core import lab_summary
 from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
 from lab_sim.recorder import RECORDER_SCHEMA_VERSION
 
@@ -44,59 +44,11 @@ LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb")
 
 
 @dataclass
-class RunLog:
-    """A log read and checked: config, scenario, keys, and the messages in log order."""
-
-    path: Path
-    cfg: Config
-    scenario: Scenario
-    controller: str
-    clock: str
-    time_scale: float
-    keys: Keys
-    messages: list[LogMessage]
-    truncated: bool
-    notes: list[str] = field(default_factory=list)
-
-
-def open_run_log(path: Path) -> RunLog:
-    """Read a run log and its metadata; raise LogError saying what is wrong or missing."""
-    info, msgs = read_log(path)
-    run = info.metadata.get("scdmpc.run")
-    if not msgs and not run:
-        raise LogError(f"{path}: the log holds no messages and no run metadata (empty or cut before the first record)")
-    if run is None:
-        raise LogError(f"{path}: no scdmpc.run metadata: not a log written by the lab simulator")
-    version = run.get("recorder_schema", "?")
-    if not version.isdigit() or int(version) > int(RECORDER_SCHEMA_VERSION):
-        raise LogError(f"{path}: recorder schema {version}, this build reads up to {RECORDER_SCHEMA_VERSION}: "
-                       f"use a newer scdmpc")
-    try:
-        cfg = build_config(json.loads(run["config"]), [])
-        scenario = Scenario.from_dict(json.loads(run["scenario"]))
-        keys = Keys(run["run_id"])
-        controller, clock, time_scale = run["controller"], run["clock"], float(run["time_scale"])
-    except (KeyError, ValueError, TypeError, ConfigError) as exc:
-        raise LogError(f"{path}: the run metadata is incomplete or invalid ({type(exc).__name__}: {exc})") from None
-    notes = []
-    newer = [m for m in msgs if m.error and "schema version" in m.error]
-    if newer:
-        notes.append(f"{len(newer)} messages of another message schema than {SCHEMA_VERSION} were skipped "
-                     f"(first: {newer[0].topic}: {newer[0].error})")
-    bad = [m for m in msgs if m.error and m not in newer]
-    if bad:
-        notes.append(f"{len(bad)} recorded messages could not be decoded (first: {bad[0].topic}: {bad[0].error})")
-    if info.truncated:
-        notes.append("the log is TRUNCATED (its writer did not finish): results cover what it holds")
-    return RunLog(path, cfg, scenario, controller, clock, time_scale, keys, msgs, info.truncated, notes)
-
-
-@dataclass
 class Recomputed:
     summary: dict[str, Any]
     metrics: RunMetrics
     records: list[StepRecord]
-    agent_metrics: dict[int, dict[int, AgentMetrics]]  # step -> sender -> metrics that counted
+    agent_metrics: dict[int, dict[Node, AgentMetrics]]  # step -> sender -> metrics that counted
     link_delays_ms: dict[str, list[float]]
     notes: list[str]
 
@@ -108,7 +60,7 @@ def recompute(log: RunLog) -> Recomputed:
     stats = NetStats()
     network = NetworkModel(cfg.network)
     pending: dict[int, dict[int, AgentMetrics]] = defaultdict(dict)
-    counted: dict[int, dict[int, AgentMetrics]] = {}
+    counted: dict[int, dict[Node, AgentMetrics]] = {}
     records: list[StepRecord] = []
     link_delays: dict[str, list[float]] = defaultdict(list)
     step_topic = keys.step_record()
@@ -146,28 +98,17 @@ def recompute(log: RunLog) -> Recomputed:
             if len(used) != len(rec.counted):
                 missing = sorted(set(rec.counted) - set(pending[rec.step]))
                 notes.append(f"step {rec.step}: the metrics of {missing} counted in the run but are not in the log")
-            if not used:
-                used = [no_agent_metrics(rec.step)]
-            elif rec.deadline_missed:
-                used = [*used[:-1], replace(used[-1], deadline_missed=True)]
-            substates = [rec.substates[k] for k in range(len(rec.substates))]
-            metrics.record_step(rec.step, rec.step * cfg.controller.dt_s, rec.states, substates, list(rec.plans), used,
-                                max(u.computation_time_ns for u in used) * 1e-6)
-            metrics.check_formation((rec.step + 1) * cfg.controller.dt_s, rec.end_states)
-            counted[rec.step] = {u.sender: u for u in used}
+            metrics.record(rec, used)
+            counted[rec.step] = {Node.from_wire(u.sender): u for u in used}
             pending.pop(rec.step, None)
             records.append(rec)
     if not records:
         raise LogError(f"{log.path}: the log holds no step records (recorder schema {RECORDER_SCHEMA_VERSION} writes "
                        f"one per step on {step_topic}); was it cut before the first step ended?")
     stats.dropped["inbox_full"] = records[-1].inbox_full
-    summary = metrics.summary(log.scenario.seed)
-    summary["clock"] = log.clock
-    summary["time_scale"] = log.time_scale
-    summary["agents_lost"] = sorted("central" if x == -1 else str(x) for x in records[-1].lost)
-    summary["network"] = stats.summary()
-    summary["network_config"] = network.cfg.to_dict()
-    summary["recorded_messages"] = len(log.messages)
+    summary = lab_summary(metrics, log.scenario.seed, clock=log.clock, time_scale=log.time_scale,
+                          lost=[Node.from_wire(x) for x in records[-1].lost], stats=stats, network=network.cfg,
+                          recorded_messages=len(log.messages))
     if log.truncated:
         summary["log_truncated"] = True
         notes.append(f"summary of steps 0..{records[-1].step} (the last complete step record); recorded_messages "
@@ -273,8 +214,7 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     for s in senders:
         ts = [k * dt for k, step in sorted(r.agent_metrics.items()) if s in step]
         vs = [step[s].computation_time_ns * 1e-6 for _k, step in sorted(r.agent_metrics.items()) if s in step]
-        label = {-1: "central", -2: "no agent"}.get(s, f"agent {s}")
-        ax.plot(ts, vs, lw=0.9, color=colors[s] if s >= 0 else "k", label=label)
+        ax.plot(ts, vs, lw=0.9, color=colors[s.vehicle] if s.is_agent else "k", label=str(s))
     deadline = cfg.controller.dt_s * cfg.controller.deadline_fraction * 1e3
     if log.clock == "realtime":
         ax.axhline(deadline * log.time_scale, color="r", ls=":", label="deadline")
@@ -332,14 +272,10 @@ def write_html(out: Path, log: RunLog, r: Recomputed, figures: list[tuple[Path, 
             f"<h1>Run {html.escape(log.keys.run_id)}: {html.escape(log.controller)}, {log.scenario.n} vehicles, "
             f"seed {log.scenario.seed}, clock {html.escape(log.clock)}</h1><p>Log: {html.escape(str(log.path))}</p>"
             f"{check}<h2>Notes</h2><ul>{notes}</ul><h2>Summary</h2><table>{rows}</table>{imgs}</body></html>")
-    path = out / "report.html"
-    path.write_text(page, encoding="utf-8")
-    return path
+    return write_atomic(out / "report.html", page)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from deploy.cli import write_json_atomic
-
     try:
         log = open_run_log(args.log)
         result = recompute(log)

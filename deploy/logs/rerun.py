@@ -3,8 +3,8 @@
 The log holds everything agent I received (its state lists on WiFi link i, its neighbours'
 protocol messages on the Ethernet links q->i, in delivery order) and everything it sent (its
 protocol messages, delivered or dropped, its commands and its metrics). The rerun builds the same
-:class:`agent.protocol.ScdmpcAgent` (or :class:`agent.cmpc.CentralController` for
-``--agent central``) and drives it like the process shell does: a state list begins a step, each
+controller (:func:`agent.factory.make_controller`: the SCDMPC agent, or the central CMPC for
+``--agent central``) and drives it through the same interface as the process shell: a state list begins a step, each
 message is received and the protocol advanced. Wall-clock events of the run are inputs too: a
 step the agent ended on its deadline, or aborted because a neighbour's liveliness token went, is
 ended the same way at the same point. Steps are re-executed from step 0 (warm starts carry over),
@@ -22,10 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from agent.controller import Controller
+from agent.factory import make_controller
 from common.errors import ConfigError
 from common.messages import PHASE_ABORT, AgentMetrics, Command, PlanMessage, VehicleStates
-from deploy.mcaplog import LogError
-from deploy.report import RunLog, open_run_log
+from common.nodes import CENTRAL, Node
+from deploy.logs.reader import LogError, RunLog, open_run_log
 
 UNTIMED_METRICS = {"computation_time_ns", "solver_time_ns"}
 ABORT_STATUSES = {"neighbour lost", "superseded"}
@@ -80,10 +82,9 @@ def _diff_fields(a: Any, b: Any, skip: set[str], tol: float) -> tuple[str, str, 
     return None
 
 
-def recorded_io(log: RunLog, agent: int | None) -> tuple[list[tuple[int, str, Any]], dict[int, StepOutputs]]:
-    """Agent ``agent``'s (None: central) inputs as (delivery ns, kind, message) in order, and its outputs per step."""
+def recorded_io(log: RunLog, node: Node) -> tuple[list[tuple[int, str, Any]], dict[int, StepOutputs]]:
+    """Controller ``node``'s inputs as (delivery ns, kind, message) in order, and its outputs per step."""
     keys = log.keys
-    name = "central" if agent is None else str(agent)
     inputs: list[tuple[int, str, Any]] = []
     outputs: dict[int, StepOutputs] = {}
     seen: set[bytes] = set()
@@ -91,17 +92,17 @@ def recorded_io(log: RunLog, agent: int | None) -> tuple[list[tuple[int, str, An
         msg = m.message
         if msg is None:
             continue
-        if isinstance(msg, VehicleStates) and m.topic == keys.state(name) and m.link == "wifi":
+        if isinstance(msg, VehicleStates) and m.topic == keys.state(node) and m.link == "wifi":
             inputs.append((m.log_ns, "state", msg))
-        elif isinstance(msg, PlanMessage) and m.link in ("eth", "dropped") and agent is not None:
+        elif isinstance(msg, PlanMessage) and m.link in ("eth", "dropped") and node.is_agent:
             ends = keys.link_ends(m.topic)
-            if ends and ends[1] == agent and m.link == "eth":  # delivered to the agent
+            if ends and ends[1] == node.vehicle and m.link == "eth":  # delivered to the agent
                 inputs.append((m.log_ns, "plan", msg))
-            elif ends and ends[0] == agent:  # sent by the agent, delivered or not
+            elif ends and ends[0] == node.vehicle:  # sent by the agent, delivered or not
                 _add_output(outputs, msg, m, seen)
-        elif isinstance(msg, Command) and m.link in ("wifi", "dropped") and msg.sender == (-1 if agent is None else agent):
+        elif isinstance(msg, Command) and m.link in ("wifi", "dropped") and msg.sender == node.wire:
             outputs.setdefault(msg.step, StepOutputs()).commands[msg.vehicle_id] = msg
-        elif isinstance(msg, AgentMetrics) and m.topic == keys.metrics(name) and m.link == "sim":
+        elif isinstance(msg, AgentMetrics) and m.topic == keys.metrics(node) and m.link == "sim":
             outputs.setdefault(msg.step, StepOutputs()).metrics = msg
     return inputs, outputs
 
@@ -155,122 +156,110 @@ class RerunResult:
     notes: list[str]
 
 
-def rerun(log: RunLog, agent: int | None, steps: tuple[int, int] | None = None, tol: float = 0.0) -> RerunResult:
-    """Re-execute agent ``agent`` (None: the central controller) on its recorded inputs; see module docstring."""
-    from agent.cmpc import CentralController
-    from agent.protocol import ScdmpcAgent, SolverBank
-    from common.model import VehicleModel
+class _Rerun:
+    """Drives one controller over its recorded inputs, as the process shell does, and collects its outputs."""
 
-    cfg, n = log.cfg, log.scenario.n
-    central = agent is None
-    if central != (log.controller == "cmpc"):
-        raise ConfigError(f"--agent {'central' if central else agent}: the run's controller is {log.controller} "
-                          f"(use {'--agent central' if log.controller == 'cmpc' else '--agent 0..' + str(n - 1)})")
-    if not central and not 0 <= agent < n:  # type: ignore[operator]
-        raise ConfigError(f"--agent {agent}: the run has agents 0..{n - 1}")
-    inputs, recorded = recorded_io(log, agent)
-    if not inputs:
-        raise LogError(f"{log.path}: no state list delivered to agent {'central' if central else agent} is in the log")
-    lo, hi = steps if steps is not None else (0, 1 << 62)
-    paths = log.scenario.paths(cfg)
-    notes = list(log.notes)
-    if central:
-        ctrl = CentralController(paths, cfg)
-    else:
-        bank = SolverBank(VehicleModel(cfg.vehicle), cfg)
-        bank.prebuild(min(n, cfg.coupling.max_degree + 1))
-        core = ScdmpcAgent(agent, paths, cfg, bank)  # type: ignore[arg-type]
-    ours: dict[int, StepOutputs] = {}
-    compared = messages = run = 0
-    current = -1
+    def __init__(self, log: RunLog, node: Node, recorded: dict[int, StepOutputs], steps: tuple[int, int], tol: float):
+        self.recorded, self.tol = recorded, tol
+        self.lo, self.hi = steps
+        self.ctrl: Controller = make_controller(log.controller, node, log.scenario.paths(log.cfg), log.cfg)
+        self.ours: dict[int, StepOutputs] = {}
+        self.compared = self.messages = self.steps_run = 0
+        self.current = -1
 
-    def collect(step: int, out: list[PlanMessage]) -> None:
-        box = ours.setdefault(step, StepOutputs())
+    def collect(self, out: list[PlanMessage]) -> None:
+        """Keep what the controller sent in the current step, and its result once there."""
+        box = self.ours.setdefault(self.current, StepOutputs())
         for m in out:
             if len(m.vehicle_ids) > 1:  # a message for nobody is not relayed, so not in the log
                 box.messages[(m.outer, m.phase, m.round)] = m
+        result = self.ctrl.result
+        if result is not None and box.metrics is None:
+            for cmd in result.commands:
+                box.commands[cmd.vehicle_id] = cmd
+            box.metrics = result.metrics
 
-    def finish_if_done(step: int) -> None:
-        if not central and core.result is not None and ours.setdefault(step, StepOutputs()).metrics is None:
-            box = ours[step]
-            box.commands[core.result.command.vehicle_id] = core.result.command
-            box.metrics = core.result.metrics
-
-    def wall_events() -> None:
+    def wall_events(self) -> None:
         """End the current step the way the run did on a wall-clock event (deadline, lost neighbour).
 
         The run's agent sent some rounds' messages and then gave up; the rerun gives up as soon as
         it has sent the same ones (inputs it buffered meanwhile change nothing it reports).
         """
-        if central or current < 0 or core.result is not None:
+        if self.current < 0 or self.ctrl.result is not None:
             return
-        rec = recorded.get(current)
+        rec = self.recorded.get(self.current)
         if rec is None or rec.metrics is None:
             return
         status = rec.metrics.status
         if status != "deadline" and status not in ABORT_STATUSES:
             return
-        sent = set(ours.get(current, StepOutputs()).messages)
+        sent = set(self.ours.get(self.current, StepOutputs()).messages)
         if not {k for k in rec.messages if k[1] != PHASE_ABORT} <= sent:
             return
-        if status == "deadline":
-            collect(current, core.advance(now_ns=1))  # the step began with deadline 0: it has passed
-        else:
-            collect(current, core.abort_step(status))
-        finish_if_done(current)
+        # a step that ended on its deadline began with deadline 0: it has passed
+        self.collect(self.ctrl.advance(now_ns=1) if status == "deadline" else self.ctrl.abort_step(status))
 
-    def check(step: int) -> Divergence | None:
-        nonlocal compared, messages
-        if not lo <= step < hi:
+    def check(self, step: int) -> Divergence | None:
+        if not self.lo <= step < self.hi:
             return None
-        compared += 1
-        rec, mine = recorded.get(step, StepOutputs()), ours.get(step, StepOutputs())
-        messages += len(mine.messages) + len(mine.commands)
-        return _compare_step(step, rec, mine, tol)
+        self.compared += 1
+        rec, mine = self.recorded.get(step, StepOutputs()), self.ours.get(step, StepOutputs())
+        self.messages += len(mine.messages) + len(mine.commands)
+        return _compare_step(step, rec, mine, self.tol)
 
-    for _t_ns, kind, msg in inputs:
-        wall_events()
-        if kind == "state":
-            if msg.step >= hi:
-                break
-            if current >= 0:
-                if not central and core.result is None:
-                    collect(current, core.abort_step("superseded"))
-                    finish_if_done(current)
-                d = check(current)
+    def state_list(self, msg: VehicleStates) -> Divergence | None:
+        """A state list ends the current step (superseded if undecided) and begins the next."""
+        if self.current >= 0:
+            if self.ctrl.result is None:
+                self.collect(self.ctrl.abort_step("superseded"))
+            d = self.check(self.current)
+            if d:
+                return d
+        self.current = msg.step
+        self.steps_run += 1
+        rec = self.recorded.get(self.current)
+        timed_out = rec is not None and rec.metrics is not None and rec.metrics.status == "deadline"
+        self.collect(self.ctrl.begin_step(msg, 0 if timed_out else None))
+        self.wall_events()
+        return None
+
+    def run(self, inputs: list[tuple[int, str, Any]]) -> Divergence | None:
+        for _t_ns, kind, msg in inputs:
+            self.wall_events()
+            if kind == "state":
+                if msg.step >= self.hi:
+                    break
+                d = self.state_list(msg)
                 if d:
-                    return RerunResult(_name(agent), run, compared, messages, d, notes)
-            current = msg.step
-            run += 1
-            if central:
-                results = ctrl.step(msg)
-                box = ours.setdefault(current, StepOutputs())
-                for r in results:
-                    box.commands[r.command.vehicle_id] = r.command
-                box.metrics = results[0].metrics
-                continue
-            rec = recorded.get(current)
-            timed_out = rec is not None and rec.metrics is not None and rec.metrics.status == "deadline"
-            collect(current, core.begin_step(msg, 0 if timed_out else None))
-            finish_if_done(current)
-            wall_events()
-        elif not central:
-            core.receive(msg)
-            if core.result is None and msg.step == core.step:
-                collect(current, core.advance())
-                finish_if_done(current)
-    wall_events()
-    if current >= 0 and current < hi:
-        d = check(current)
-        if d:
-            return RerunResult(_name(agent), run, compared, messages, d, notes)
-    if compared == 0:
-        notes.append(f"no step of the range {lo}:{hi} is in the log")
-    return RerunResult(_name(agent), run, compared, messages, None, notes)
+                    return d
+            else:
+                self.ctrl.receive(msg)
+                if self.ctrl.result is None and msg.step == self.current:
+                    self.collect(self.ctrl.advance())
+        self.wall_events()
+        return self.check(self.current) if 0 <= self.current < self.hi else None
 
 
-def _name(agent: int | None) -> str:
-    return "central" if agent is None else f"agent {agent}"
+def rerun(log: RunLog, node: Node, steps: tuple[int, int] | None = None, tol: float = 0.0) -> RerunResult:
+    """Re-execute controller ``node`` (an agent, or CENTRAL for CMPC) on its recorded inputs; see module docstring."""
+    n = log.scenario.n
+    if (node == CENTRAL) != (log.controller == "cmpc") or (node.is_agent and not 0 <= node.vehicle < n):
+        expected = "--agent central" if log.controller == "cmpc" else f"--agent 0..{n - 1}"
+        raise ConfigError(f"--agent {node.name}: the run's controller is {log.controller} with {n} vehicles "
+                          f"(use {expected})")
+    inputs, recorded = recorded_io(log, node)
+    if not inputs:
+        raise LogError(f"{log.path}: no state list delivered to {node} is in the log")
+    r = _Rerun(log, node, recorded, steps if steps is not None else (0, 1 << 62), tol)
+    divergence = r.run(inputs)
+    notes = list(log.notes)
+    if r.compared == 0 and divergence is None:
+        notes.append(f"no step of the range {r.lo}:{r.hi} is in the log")
+    return RerunResult(_name(node), r.steps_run, r.compared, r.messages, divergence, notes)
+
+
+def _name(node: Node) -> str:
+    return "central" if node == CENTRAL else f"agent {node.vehicle}"
 
 
 def parse_steps(text: str) -> tuple[int, int]:
@@ -295,15 +284,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_rerun(args: argparse.Namespace) -> int:
-    if args.agent == "central":
-        agent = None
-    elif args.agent.isdigit():
-        agent = int(args.agent)
-    else:
+    node = Node.parse(args.agent)
+    if node is None or not (node.is_agent or node == CENTRAL):
         raise ConfigError(f"--agent: expected an agent id or central, got {args.agent!r}")
     try:
         log = open_run_log(args.log)
-        result = rerun(log, agent, args.steps, args.tolerance)
+        result = rerun(log, node, args.steps, args.tolerance)
     except LogError as exc:
         print(f"scdmpc rerun: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,79 @@
+"""The one controller interface that every driver uses, and the factory that builds either controller.
+
+A controller is a pure message-in/message-out object (no transport, clock or file):
+
+* :meth:`Controller.begin_step` takes the lab's state list (and the wall-clock deadline, if any)
+  and returns the protocol messages to send;
+* :meth:`Controller.receive` buffers a neighbour's :class:`PlanMessage`;
+* :meth:`Controller.advance` does what the messages received so far allow (``now_ns`` past the
+  deadline: give up and fall back) and returns the messages to send;
+* :meth:`Controller.abort_step` gives the step up (a neighbour is gone, a newer state list came);
+* :attr:`Controller.result` is the :class:`StepResult` once the step is decided: one command per
+  controlled vehicle, and the metrics;
+* :meth:`Controller.status` is a snapshot for shells (diagnostics, subscriptions).
+
+:class:`agent.protocol.ScdmpcAgent` (one vehicle, SCDMPC) and :class:`agent.cmpc.CentralController`
+(every vehicle, CMPC: decided within ``begin_step``, never sends a protocol message) implement it;
+the agent process, the in-process simulation and the offline re-run drive both the same way;
+:func:`agent.factory.make_controller` builds either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
+from common.nodes import Node
+
+
+@dataclass
+class StepResult:
+    """What one step produced: a command per controlled vehicle and the controller's metrics."""
+
+    commands: tuple[Command, ...]
+    metrics: AgentMetrics
+    plans: dict[int, np.ndarray]  # vehicle -> the applied plan (N_p + 1, 5)
+    copies: dict[int, np.ndarray]  # SCDMPC: the final synchronized copies of every vehicle of V_i
+
+    @property
+    def command(self) -> Command:
+        """The command of a single-vehicle controller (an SCDMPC agent)."""
+        if len(self.commands) != 1:
+            raise ValueError(f"{len(self.commands)} commands: use .commands")
+        return self.commands[0]
+
+
+@dataclass(frozen=True)
+class Status:
+    """A snapshot of a controller for its shell."""
+
+    step: int  # the current step (-1 before the first)
+    decided: bool  # the step's result is there
+    phase: str  # "sync", "decision", "decided" or "idle"
+    round: int  # protocol round of the phase
+    outer: int  # outer iteration
+    neighbours: tuple[int, ...]  # current coupling neighbours (whose links to listen to)
+    waiting_for: tuple[int, ...]  # neighbours whose message of the current round has not arrived
+
+
+class Controller(Protocol):
+    node: Node
+    vehicles: tuple[int, ...]  # the vehicles it commands
+    result: StepResult | None
+
+    def begin_step(self, states: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]: ...
+
+    def receive(self, msg: PlanMessage) -> None: ...
+
+    def advance(self, now_ns: int | None = None) -> list[PlanMessage]: ...
+
+    def abort_step(self, reason: str) -> list[PlanMessage]: ...
+
+    def status(self) -> Status: ...
+
+    def neighbours_at(self, states: VehicleStates) -> tuple[int, ...]:
+        """The coupling neighbours the controller will have for this state list (subscribe before solving)."""
+        ...

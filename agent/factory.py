@@ -1,0 +1,27 @@
+"""The one factory of controllers: :func:`make_controller` builds an SCDMPC agent or the central CMPC."""
+
+from __future__ import annotations
+
+from agent.cmpc import CentralController
+from agent.controller import Controller
+from agent.protocol import ScdmpcAgent, SolverBank
+from common.config import Config
+from common.nodes import CENTRAL, Node
+from common.scenario import ReferencePath
+
+
+def make_controller(kind: str, node: Node, paths: list[ReferencePath], cfg: Config, solvers: object | None = None,
+                    solve_log: dict[int, list[float]] | None = None) -> Controller:
+    """The controller ``kind`` (``scdmpc`` or ``cmpc``) for ``node``; solvers: a shared
+    :class:`agent.protocol.SolverBank` (SCDMPC; built and pre-built here if None)."""
+    if kind == "cmpc":
+        if node != CENTRAL:
+            raise ValueError(f"the CMPC controller runs as the central node, not {node}")
+        return CentralController(paths, cfg, solve_log)
+    if kind != "scdmpc":
+        raise ValueError(f"unknown controller {kind!r}: expected scdmpc or cmpc")
+    if not node.is_agent:
+        raise ValueError(f"an SCDMPC controller runs as an agent node, not {node}")
+    if solvers is None:
+        solvers = SolverBank.for_fleet(cfg, len(paths), solve_log)
+    return ScdmpcAgent(node.vehicle, paths, cfg, solvers)  # type: ignore[arg-type]
