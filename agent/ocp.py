@@ -88,15 +88,16 @@ class MultiVehicleOcp:
         self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
         choice = solver or cfg.solver
         if choice == "auto":
-            choice = "fatrop" if n_vehicles <= 6 else "ipopt"
+            choice = "fatrop" if n_vehicles <= cfg.solver_fatrop_max_vehicles else "ipopt"
         self.solver_name = choice
-        t0 = time.perf_counter()
         self._build()
-        self.build_time_s = time.perf_counter() - t0
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
 
     # -- construction -----------------------------------------------------------------------
     def _build(self) -> None:
+        # long: one symbolic construction of the NLP in stage order (fatrop's structure detection needs
+        # each stage's variables and constraints together); helpers would pass the growing w/g/lbw/ubw
+        # lists and a dozen symbols back and forth without making it clearer
         m, n_p, k_obs, cfg = self.m, self.np_, self.k_obs, self.cfg
         f = self.model.casadi_step(cfg.dt_s)
         rate = self.model.input_rate_limit(cfg.dt_s)
@@ -188,14 +189,15 @@ class MultiVehicleOcp:
         nlp = {"x": ca.vertcat(*w), "p": params, "f": cost, "g": ca.vertcat(*g)}
         if self.solver_name == "fatrop":
             opts = {"structure_detection": "auto", "equality": equality, "expand": True, "print_time": False,
-                    "fatrop": {"print_level": 0, "mu_init": 1e-2, "bound_push": 1e-4, "max_iter": cfg.solver_max_iter,
+                    "fatrop": {"print_level": 0, "mu_init": cfg.solver_mu_init, "bound_push": cfg.solver_bound_push,
+                               "max_iter": cfg.solver_max_iter,
                                "tol": cfg.solver_tolerance}}
             self._solver = ca.nlpsol("local_ocp", "fatrop", nlp, opts)
         elif self.solver_name == "ipopt":
             opts = {"expand": True, "print_time": False,
-                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.solver_max_iter, "mu_init": 1e-2,
-                              "bound_push": 1e-4, "bound_frac": 1e-4, "tol": cfg.solver_tolerance,
-                              "acceptable_tol": 1e-4}}
+                    "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.solver_max_iter, "mu_init": cfg.solver_mu_init,
+                              "bound_push": cfg.solver_bound_push, "bound_frac": cfg.solver_bound_push,
+                              "tol": cfg.solver_tolerance, "acceptable_tol": cfg.solver_acceptable_tolerance}}
             self._solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
         else:
             raise ValueError(f"unknown solver {self.solver_name!r}")

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import queue
 import signal
 import sys
 import time
@@ -29,7 +28,7 @@ from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
 from common.runspec import RunSpec
-from common.transport import open_session, read_stamp, reliable_publisher, session_config, stamp_now
+from common.transport import Inbox, open_session, reliable_publisher, session_config, stamp_now
 
 
 class AgentShell:
@@ -39,8 +38,7 @@ class AgentShell:
         self.spec, self.cfg = spec, spec.cfg
         self.keys = Keys(spec.run_id)
         self.node = node
-        self.inbox: queue.Queue = queue.Queue(maxsize=self.cfg.lab.agent_inbox_capacity)
-        self.dropped_inbox = 0
+        self.inbox = Inbox(self.cfg.lab.agent_inbox_capacity)
         self.malformed = 0
         self.stop = False
         self.parent_pid = os.getppid()
@@ -56,20 +54,13 @@ class AgentShell:
     def _say(self, text: str) -> None:
         print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
-    def _enqueue(self, kind: str, sample: Any) -> None:
-        try:
-            self.inbox.put_nowait((kind, str(sample.key_expr), sample.payload.to_bytes(), read_stamp(sample),
-                                   time.time_ns(), str(sample.kind)))
-        except queue.Full:
-            self.dropped_inbox += 1
-
     def run(self) -> int:
         cfg = session_config("client", connect=[self.spec.endpoint])
         with open_session(cfg) as session:
             self.session = session
             k = self.keys
-            state_sub = session.declare_subscriber(k.state(self.node), lambda s: self._enqueue("state", s))
-            alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), lambda s: self._enqueue("alive", s))
+            state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
+            alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"))
             self.pub_plan = reliable_publisher(session, k.egress(self.node)) if self.node.is_agent else None
             self.pub_metrics = reliable_publisher(session, k.metrics(self.node))
             self.pub_cmd = {j: reliable_publisher(session, k.command(j)) for j in self.core.vehicles}
@@ -82,7 +73,7 @@ class AgentShell:
                 for sub in [state_sub, alive_sub, *self.link_subs.values()]:
                     with contextlib.suppress(Exception):
                         sub.undeclare()
-        self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.dropped_inbox})")
+        self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.inbox.overflows})")
         return 0
 
     # -- main loop ----------------------------------------------------------------------------------
@@ -91,11 +82,11 @@ class AgentShell:
             if os.getppid() != self.parent_pid:
                 self._say("launcher is gone; stopping")
                 return
-            try:
-                kind, key, payload, sent, recv, sample_kind = self.inbox.get(timeout=0.05)
-            except queue.Empty:
+            item = self.inbox.get(0.05)
+            if item is None:
                 self._tick()
                 continue
+            kind, key, payload, sent, recv, sample_kind = item
             if kind == "state":
                 self._on_state(key, payload, recv, sent)
             elif kind == "plan":
@@ -154,7 +145,7 @@ class AgentShell:
                 self.subscription_changes += 1
         for q in sorted(neighbours - set(self.link_subs)):
             self.link_subs[q] = self.session.declare_subscriber(self.keys.link(q, self.node),
-                                                                lambda s: self._enqueue("plan", s))
+                                                                self.inbox.handler("plan"))
             self.subscription_changes += 1
 
     def _on_plan(self, key: str, payload: bytes) -> None:

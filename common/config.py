@@ -61,8 +61,15 @@ class ControllerConfig:
     safety_margin_m: float = _f(0.02, "m", "added to the safety distance inside the OCP", lo=0.0)
     obstacle_slots: int = _f(2, "1", "non-neighbour vehicles avoided as predicted obstacles", lo=0, hi=8)
     obstacle_penalty: float = _f(1000.0, "1/m^2", "weight of the obstacle slack (soft constraint)", lo=0.0)
-    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to 6 vehicles, else ipopt), fatrop, ipopt",
+    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to solver_fatrop_max_vehicles, else ipopt), fatrop, ipopt",
                      choices=("auto", "fatrop", "ipopt"))
+    solver_fatrop_max_vehicles: int = _f(6, "vehicles", "auto: the largest problem solved with fatrop (beyond it, ipopt)",
+                                         lo=1, hi=64)
+    solver_mu_init: float = _f(1e-2, "1", "initial barrier parameter of the interior-point solver", lo=1e-12, hi=1.0)
+    solver_bound_push: float = _f(1e-4, "1", "how far the solver moves the initial guess inside the bounds (bound_push; "
+                                  "ipopt: bound_frac too)", lo=1e-12, hi=0.5)
+    solver_acceptable_tolerance: float = _f(1e-4, "1", "ipopt: an iterate within this (for several iterations) counts "
+                                            "as converged", lo=1e-12)
     solver_max_iter: int = _f(100, "1", "iteration limit of the NLP solver", lo=1)
     solver_tolerance: float = _f(1e-5, "1", "KKT tolerance of the NLP solver (fatrop's 1e-8 default stalls near the optimum)",
                                  lo=1e-12)

@@ -119,11 +119,6 @@ class VehicleModel:
         return ca.Function("bicycle_step", [z, u], [ca.vertcat(pose, u)], ["z", "u"], ["z_next"])
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 def brake_speed(v: float, dv: float) -> float:
     """Speed after braking by dv >= 0 from v: towards 0 from either side, never past it.
 

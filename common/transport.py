@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import queue
 import socket
 import struct
 import time
@@ -80,3 +81,33 @@ def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 
 def reliable_put(session: zenoh.Session, key: str, payload: bytes) -> None:
     session.put(key, payload, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+class Inbox:
+    """The bounded queue that Zenoh callbacks fill (never blocking, never calling Zenoh); one thread drains it.
+
+    Each item is (kind, key, payload bytes, send stamp or None, receive time [ns], sample kind);
+    a sample that does not fit is dropped and counted in :attr:`overflows`.
+    """
+
+    def __init__(self, capacity: int):
+        self._queue: queue.Queue = queue.Queue(maxsize=capacity)
+        self.overflows = 0
+
+    def handler(self, kind: str) -> Any:
+        """A Zenoh callback that files samples under ``kind``."""
+        return lambda sample: self.put(kind, sample)
+
+    def put(self, kind: str, sample: Any) -> None:
+        try:
+            self._queue.put_nowait((kind, str(sample.key_expr), sample.payload.to_bytes(), read_stamp(sample),
+                                    time.time_ns(), str(sample.kind)))
+        except queue.Full:
+            self.overflows += 1
+
+    def get(self, timeout_s: float) -> tuple | None:
+        """The next item, or None after ``timeout_s``."""
+        try:
+            return self._queue.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None

@@ -102,7 +102,7 @@ def run_realtime(lab: Any) -> None:
 def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool) -> bool:
     """Record the current step (log, viewing channels, progress); True when the run is over."""
     core, cfg = lab.core, lab.cfg
-    done = core.finish_step(substates, deadline_missed, lab.relay.stats.dropped["inbox_full"])
+    done = core.finish_step(substates, deadline_missed, lab.inbox.overflows)
     record, now = done.record, time.time_ns()
     lab.recorder.write(lab.keys.step_record(), codec.encode(record), link="sim", src="lab", dst="recorder",
                        publish_ns=now, log_ns=now)

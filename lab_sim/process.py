@@ -26,21 +26,18 @@ import contextlib
 import heapq
 import itertools
 import os
-import queue
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
 from common import codec
-from common.errors import CodecError, ConfigError
-from common.files import write_json_atomic
+from common.errors import CodecError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
 from common.nodes import LAB, Node
 from common.runspec import RunSpec
-from common.transport import STAMP, open_session, read_stamp, reliable_publisher, session_config
+from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config
 from lab_sim import clock
 from lab_sim.core import CommandDelivery, Delivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery, lab_summary
 from lab_sim.netem import NetemService
@@ -56,7 +53,7 @@ class LabProcess:
         self.keys = Keys(spec.run_id)
         self.core = LabCore(self.cfg, spec.scenario, spec.controller)
         self.relay = Relay(NetworkModel(self.cfg.network))
-        self.inbox: queue.Queue = queue.Queue(maxsize=self.cfg.lab.inbox_capacity)
+        self.inbox = Inbox(self.cfg.lab.inbox_capacity)
         self.events: list[tuple[int, int, Delivery]] = []  # (due wall ns, seq, delivery) heap
         self._seq = itertools.count()
         self.started = threading.Event()
@@ -67,14 +64,6 @@ class LabProcess:
 
     def say(self, text: str) -> None:
         print(f"[lab {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
-
-    def _enqueue(self, kind: str, sample: Any) -> None:
-        """Zenoh callback: copy what is needed and return at once (never block, never call Zenoh)."""
-        try:
-            self.inbox.put_nowait((kind, str(sample.key_expr), sample.payload.to_bytes(), read_stamp(sample),
-                                   time.time_ns(), str(sample.kind)))
-        except queue.Full:
-            self.relay.stats.dropped["inbox_full"] += 1
 
     def pub(self, key: str) -> Any:
         if key not in self._pubs:
@@ -90,10 +79,10 @@ class LabProcess:
             with open_session(session_config("router", listen=[self.listen])) as session:
                 self.session = session
                 k = self.keys
-                subs = [session.declare_subscriber(key, lambda x, kind=kind: self._enqueue(kind, x)) for kind, key in
+                subs = [session.declare_subscriber(key, self.inbox.handler(kind)) for kind, key in
                         (("plan", k.all_egress()), ("command", k.all_commands()), ("metrics", k.all_metrics()),
                          ("control", k.control()))]
-                subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), lambda x: self._enqueue("alive", x),
+                subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"),
                                                                     history=True))
                 self.netem = NetemService(session, k.netem(), self.relay.network)
                 token = session.liveliness().declare_token(k.lab_alive())
@@ -108,6 +97,7 @@ class LabProcess:
                             sub.undeclare()
         finally:
             self.recorder.close()
+        self.relay.stats.dropped["inbox_full"] = self.inbox.overflows
         return lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
                            time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
                            network=self.relay.network.cfg, recorded_messages=self.recorder.messages)
@@ -134,11 +124,9 @@ class LabProcess:
             if now >= until_ns or self.stop_requested:
                 return
             wait_ns = min(until_ns, self.events[0][0]) - now if self.events else until_ns - now
-            try:
-                item = self.inbox.get(timeout=max(wait_ns, 0) / 1e9)
-            except queue.Empty:
-                continue
-            self._handle(*item)
+            item = self.inbox.get(wait_ns / 1e9)
+            if item is not None:
+                self._handle(*item)
 
     def _handle(self, kind: str, key: str, payload: bytes, sent_ns: int | None, recv: int, sample_kind: str) -> None:
         sent = sent_ns if sent_ns is not None else recv
@@ -242,32 +230,3 @@ class LabProcess:
             pub.put(d.payload, attachment=STAMP.pack(d.sent_ns))
         self.relay.delivered(d, now)
         self.recorder.write(topic, d.payload, link=d.kind, src=d.src.path, dst=dst, publish_ns=d.sent_ns, log_ns=now)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m lab_sim", description="The lab simulator process of a fleet run.")
-    p.add_argument("--spec", required=True, help="run_spec.json written by scdmpc launch")
-    args = p.parse_args(argv)
-    try:
-        spec = RunSpec.read(args.spec)
-    except ConfigError as exc:
-        print(f"lab_sim: error: {exc}", file=sys.stderr)
-        return 2
-    lab = LabProcess(spec, spec.endpoint)
-    # The lab emulates the network and the vehicles: it must not be starved by the agents'
-    # computation, or its deliveries come late (measured: +1 ms median on a loaded 2-core machine).
-    # Raising the priority needs privileges; without them the lab runs at normal priority.
-    with contextlib.suppress(OSError):
-        os.nice(-10)
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        lab.stop_requested = True
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    summary = lab.run()
-    write_json_atomic(spec.out_dir / "lab_summary.json", summary)
-    lab.say(f"done: {summary['steps']} steps, reached {summary['reached_formation']}")
-    return 0

@@ -167,6 +167,60 @@ class Fleet:
             f.close()
         return {name: p.returncode for name, p in self.procs.items()}
 
+    def run(self, timeout_s: float, progress: Progress, kills: list[tuple[int, int]], on_started: Any = None) -> None:
+        """Bring the fleet up (lab, then agents, each waited for by liveliness), start it, watch it to the end."""
+        spec, keys = self.spec, self.keys
+        self.start_lab()
+        self.say(f"lab started (pid {self.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
+        with open_session(session_config("client", connect=[spec.endpoint])) as session:
+            self.wait_alive(session, [keys.lab_alive()], spec.cfg.lab.ready_timeout_s, "lab")
+            names = self.start_agents()
+            tokens = [keys.agent_alive(node) for node in controller_nodes(spec.controller, spec.scenario.n)]
+            self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents")
+            self.say(f"{len(names)} agent process(es) up; starting")
+            if on_started is not None:
+                on_started(self)
+
+            def on_progress(sample: Any) -> None:
+                with contextlib.suppress(queue.Full, ValueError):
+                    self.events.put_nowait(("progress", json.loads(sample.payload.to_bytes())))
+
+            sub = session.declare_subscriber(keys.progress(), on_progress)
+            reliable_put(session, keys.control(), b"start")
+            try:
+                self.watch(time.monotonic() + timeout_s, timeout_s, progress, kills)
+            finally:
+                sub.undeclare()
+                if self.procs["lab"].poll() is None:
+                    reliable_put(session, keys.control(), b"stop")
+
+    def watch(self, deadline: float, timeout_s: float, progress: Progress, kills: list[tuple[int, int]]) -> None:
+        """Until the lab ends: check the children, sample memory, show progress, inject the kills."""
+        lab = self.procs["lab"]
+        next_sample = 0.0
+        while lab.poll() is None:
+            self.check_children()
+            if time.monotonic() >= next_sample:
+                self.sample_memory()
+                next_sample = time.monotonic() + 5.0
+            if time.monotonic() > deadline:
+                raise FleetError(f"timeout: the run did not finish within {timeout_s:.0f} s")
+            try:
+                kind, info, *_ = self.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if kind != "progress" or not isinstance(info, dict):
+                continue
+            lost = info.get("lost") or []
+            progress(int(info.get("step", 0)), max(int(info.get("total", 1)), 1),
+                     f", lost: {', '.join(map(str, lost))}" if lost else "")
+            for ident, step in kills:
+                proc = self.procs[f"agent-{ident}"]
+                if info.get("step", 0) >= step and proc.poll() is None:
+                    self.say(f"fault injection: killing agent {ident} (pid {proc.pid}) at step {info['step']}")
+                    proc.kill()
+        self.check_children()
+
     def sample_memory(self) -> None:
         """Resident memory [MB] of every running child: first, last, maximum, and a series (one point a minute)."""
         for name, p in self.procs.items():
@@ -246,53 +300,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     if in_main_thread:
         signal.signal(signal.SIGTERM, _raise_interrupt)  # a terminated launcher still stops its fleet
     try:
-        fleet.start_lab()
-        fleet.say(f"lab started (pid {fleet.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
-        with open_session(session_config("client", connect=[spec.endpoint])) as session:
-            keys = Keys(spec.run_id)
-            fleet.wait_alive(session, [keys.lab_alive()], cfg.lab.ready_timeout_s, "lab")
-            names = fleet.start_agents()
-            tokens = [keys.agent_alive(node) for node in controller_nodes(controller, scenario.n)]
-            fleet.wait_alive(session, tokens, cfg.lab.ready_timeout_s, "agents")
-            fleet.say(f"{len(names)} agent process(es) up; starting")
-            if on_started is not None:
-                on_started(fleet)
-
-            def on_progress(sample: Any) -> None:
-                with contextlib.suppress(queue.Full, ValueError):
-                    fleet.events.put_nowait(("progress", json.loads(sample.payload.to_bytes())))
-
-            sub = session.declare_subscriber(keys.progress(), on_progress)
-            reliable_put(session, keys.control(), b"start")
-            deadline = time.monotonic() + timeout_s
-            lab = fleet.procs["lab"]
-            next_sample = 0.0
-            try:
-                while lab.poll() is None:
-                    fleet.check_children()
-                    if time.monotonic() >= next_sample:
-                        fleet.sample_memory()
-                        next_sample = time.monotonic() + 5.0
-                    if time.monotonic() > deadline:
-                        raise FleetError(f"timeout: the run did not finish within {timeout_s:.0f} s")
-                    try:
-                        kind, info, *_ = fleet.events.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    if kind == "progress" and isinstance(info, dict):
-                        lost = info.get("lost") or []
-                        progress(int(info.get("step", 0)), max(int(info.get("total", 1)), 1),
-                                 f", lost: {', '.join(map(str, lost))}" if lost else "")
-                        for ident, step in kills or []:
-                            proc = fleet.procs[f"agent-{ident}"]
-                            if info.get("step", 0) >= step and proc.poll() is None:
-                                fleet.say(f"fault injection: killing agent {ident} (pid {proc.pid}) at step {info['step']}")
-                                proc.kill()
-                fleet.check_children()
-            finally:
-                sub.undeclare()
-                if lab.poll() is None:
-                    reliable_put(session, keys.control(), b"stop")
+        fleet.run(timeout_s, progress, kills or [], on_started)
     except KeyboardInterrupt:
         interrupted = True
         error = "interrupted"

@@ -75,8 +75,7 @@ def recompute(log: RunLog) -> Recomputed:
                 ends = keys.link_ends(m.topic)
                 name = eth_link(*ends) if ends else m.topic
             else:
-                ends_node = m.metadata.get("dst", "") if m.metadata.get("src") == "lab" else m.metadata.get("src", "")
-                name = wifi_link(ends_node.split("/")[-1])
+                name = _wifi_link_of(m.metadata)
             link_delays[name].append(delay_ms)
         elif link == "dropped":
             kind = m.metadata.get("kind", "?")
@@ -114,6 +113,14 @@ def recompute(log: RunLog) -> Recomputed:
         notes.append(f"summary of steps 0..{records[-1].step} (the last complete step record); recorded_messages "
                      f"counts the messages up to the cut")
     return Recomputed(summary, metrics, records, counted, dict(link_delays), notes)
+
+
+def _wifi_link_of(meta: dict[str, str]) -> str:
+    """The emulated WiFi link a recorded message took: the receiving agent's for a state list, the
+    vehicle's for a command (``src``/``dst`` labels as written by the lab)."""
+    end = meta.get("dst", "") if meta.get("src") == "lab" else meta.get("dst", "").replace("vehicle/", "agent/")
+    node = Node.parse(end.split("/")[-1])
+    return wifi_link(node) if node is not None else f"wifi:{end}"
 
 
 def compare(ours: dict[str, Any], theirs: dict[str, Any], rel: float = 1e-9) -> list[str]:
@@ -155,21 +162,44 @@ def _instants(text: str | None, records: list[StepRecord], dt_s: float) -> list[
     return sorted(set(out))
 
 
-def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = None) -> list[tuple[Path, str]]:
-    from matplotlib.patches import Polygon
+@dataclass
+class _FigureContext:
+    """What every figure of a report draws from."""
 
+    plt: Any
+    r: Recomputed
+    log: RunLog
+    cfg: Any
+    dt: float
+    n: int
+    colors: Any
+    t: np.ndarray  # (K,) simulated time of each recorded step [s]
+    states: np.ndarray  # (K, N, 5) states at each recorded step's start
+    out: Path
+    instants: str | None = None
+
+
+def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = None) -> list[tuple[Path, str]]:
+    """Every figure of the report (PNG files in ``out``), with its caption."""
     plt = pyplot()
+    dt = log.cfg.controller.dt_s
+    ctx = _FigureContext(plt, r, log, log.cfg, dt, log.scenario.n, plt.cm.tab20(np.linspace(0, 1, max(log.scenario.n, 2))),
+                         np.array([rec.step * dt for rec in r.records]), np.array([rec.states for rec in r.records]),
+                         out, instants)
+    figures = [_fig_trajectories(ctx), _fig_deviation(ctx), _fig_computation(ctx), _fig_synchronization(ctx)]
+    if r.link_delays_ms:
+        figures.append(_fig_delays(ctx))
+    return figures
+
+
+def _fig_trajectories(ctx: _FigureContext) -> tuple[Path, str]:
+    """x-y trajectories over the reference paths, footprints at the chosen instants."""
+    from matplotlib.patches import Polygon
 
     from common.geometry import footprint_corners
 
-    cfg = log.cfg
-    dt = cfg.controller.dt_s
-    n = log.scenario.n
-    colors = plt.cm.tab20(np.linspace(0, 1, max(n, 2)))
-    written: list[tuple[Path, str]] = []
-    t = np.array([rec.step * dt for rec in r.records])
-    states = np.array([rec.states for rec in r.records])  # (K, N, 5)
-
+    plt, r, log, cfg, dt, n, colors = ctx.plt, ctx.r, ctx.log, ctx.cfg, ctx.dt, ctx.n, ctx.colors
+    states, out, instants = ctx.states, ctx.out, ctx.instants
     fig, ax = plt.subplots(figsize=(7, 7))
     for j, path in enumerate(log.scenario.paths(cfg)):
         ax.plot(path.points[:, 0], path.points[:, 1], ls="--", lw=0.8, color=colors[j], alpha=0.6)
@@ -191,8 +221,12 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     ax.set_title(f"Trajectories (solid) over reference paths (dashed); footprints at t = "
                  f"{', '.join(f'{r.records[k].step * dt:.1f}' for k in picks)} s", fontsize=9)
     ax.legend(fontsize=6, ncol=2, loc="lower right")
-    written.append((save(fig, out / "trajectories.png"), "x-y trajectories over the reference paths"))
+    return (save(fig, out / "trajectories.png"), "x-y trajectories over the reference paths")
 
+
+def _fig_deviation(ctx: _FigureContext) -> tuple[Path, str]:
+    """Path and speed deviation per vehicle over time."""
+    plt, r, n, colors, t, out = ctx.plt, ctx.r, ctx.n, ctx.colors, ctx.t, ctx.out
     per = r.metrics.per_step
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     pd = np.array([p["path_dev_m"] for p in per])
@@ -207,8 +241,12 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle("Deviation from the reference per vehicle")
-    written.append((save(fig, out / "deviation.png"), "path and speed deviation over time"))
+    return (save(fig, out / "deviation.png"), "path and speed deviation over time")
 
+
+def _fig_computation(ctx: _FigureContext) -> tuple[Path, str]:
+    """Computation time per agent and step."""
+    plt, r, log, cfg, dt, colors, out = ctx.plt, ctx.r, ctx.log, ctx.cfg, ctx.dt, ctx.colors, ctx.out
     fig, ax = plt.subplots(figsize=(9, 4))
     senders = sorted({s for step in r.agent_metrics.values() for s in step})
     for s in senders:
@@ -223,8 +261,13 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     ax.set_title(f"Computation time per agent and step ({log.clock} clock)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=6)
-    written.append((save(fig, out / "computation.png"), "computation time per agent per step"))
+    return (save(fig, out / "computation.png"), "computation time per agent per step")
 
+
+def _fig_synchronization(ctx: _FigureContext) -> tuple[Path, str]:
+    """Synchronization rounds, outer iterations and inconsistency per step."""
+    plt, r, t, out = ctx.plt, ctx.r, ctx.t, ctx.out
+    per = r.metrics.per_step
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     axes[0].step(t, [p["sync_rounds"] for p in per], where="post")
     axes[0].set_ylabel("sync rounds (max)")
@@ -236,21 +279,25 @@ def draw_figures(r: Recomputed, log: RunLog, out: Path, instants: str | None = N
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle("Synchronization per step")
-    written.append((save(fig, out / "synchronization.png"),
-                    "synchronization rounds, outer iterations and prediction inconsistency per step"))
+    return (save(fig, out / "synchronization.png"),
+                    "synchronization rounds, outer iterations and prediction inconsistency per step")
 
-    if r.link_delays_ms:
-        names = sorted(r.link_delays_ms, key=lambda s: (s.split(":")[0], [int(x) for x in s.split(":")[1].replace("->", " ").split()
-                                                                         if x.isdigit()]))
-        fig, ax = plt.subplots(figsize=(9, max(3, 0.22 * len(names) + 1)))
-        ax.boxplot([r.link_delays_ms[k] for k in names], orientation="horizontal", tick_labels=names, showfliers=True,
-                   flierprops={"markersize": 2})
-        ax.set_xlabel("measured one-way delay (delivery - send) [ms]")
-        ax.set_title("Measured delay per link")
-        ax.tick_params(axis="y", labelsize=6)
-        ax.grid(alpha=0.3, axis="x")
-        written.append((save(fig, out / "delays.png"), "measured delay per link"))
-    return written
+
+def _fig_delays(ctx: _FigureContext) -> tuple[Path, str]:
+    """Measured one-way delay per link."""
+    plt, r, out = ctx.plt, ctx.r, ctx.out
+    names = sorted(r.link_delays_ms, key=lambda s: (s.split(":")[0], [int(x) for x in s.split(":")[1].replace("->", " ").split()
+                                                                     if x.isdigit()]))
+    fig, ax = plt.subplots(figsize=(9, max(3, 0.22 * len(names) + 1)))
+    ax.boxplot([r.link_delays_ms[k] for k in names], orientation="horizontal", tick_labels=names, showfliers=True,
+               flierprops={"markersize": 2})
+    ax.set_xlabel("measured one-way delay (delivery - send) [ms]")
+    ax.set_title("Measured delay per link")
+    ax.tick_params(axis="y", labelsize=6)
+    ax.grid(alpha=0.3, axis="x")
+    return (save(fig, out / "delays.png"), "measured delay per link")
+
+
 
 
 def write_html(out: Path, log: RunLog, r: Recomputed, figures: list[tuple[Path, str]], diffs: list[str] | None) -> Path:

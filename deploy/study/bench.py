@@ -82,7 +82,8 @@ def _solve_rows(args: argparse.Namespace, counts: list[int], controller: str, fu
         failures = 0
         for seed in args.seeds:
             failures += inprocess.simulate(formation(n, seed, cfg), cfg, controller, solve_log=log).summary["solver_failures"]
-        choice = cfg.controller.solver if cfg.controller.solver != "auto" else ("fatrop" if n <= 6 else "ipopt")
+        choice = cfg.controller.solver if cfg.controller.solver != "auto" else \
+            ("fatrop" if n <= cfg.controller.solver_fatrop_max_vehicles else "ipopt")
         rows.append({"vehicles": n, "solver": choice, **_stats(log.get(n, [])), "not_converged": failures})
         print(f"{controller}, OCP with {n} vehicles: {rows[-1]}", file=sys.stderr)
     return rows
@@ -126,6 +127,8 @@ def _messages_per_agent_step(n: int) -> float:
 
 def bench_relay(args: argparse.Namespace) -> list[dict]:
     """Load the lab's Ethernet fabric at the message rate of an N-vehicle fleet and time the relay."""
+    # long: one measurement per N (start a lab, fake the agents' tokens, load at a fixed rate, read the
+    # lab's CPU, stop); the steps share the session, the lock and the samples
     import secrets
     import threading
 

@@ -11,9 +11,9 @@ from agent.ocp import OcpResult
 from agent.sync import average, holders_heard, metropolis_weights, owner_weights, spread
 from common.config import build_config
 from common.graph import CouplingGraph
+from common.messages import VehicleStates
 from common.model import VehicleModel
 from common.scenario import ReferencePath
-from deploy.inprocess import InProcessBus
 
 
 @st.composite
@@ -80,6 +80,20 @@ def test_angles_are_averaged_across_the_wrap():
     assert spread([a, b]) == pytest.approx(0.2)
 
 
+def _run_step(agents, states_msg):
+    """Deliver every message to the agents of its sender's sub-graph until every agent has decided."""
+    out = [m for a in agents for m in a.begin_step(states_msg)]
+    while any(a.result is None for a in agents):
+        assert out, f"protocol stalled: {[a.status().waiting_for for a in agents if a.result is None]}"
+        batch, out = out, []
+        for m in batch:
+            for dst in m.vehicle_ids.tolist():
+                if dst != m.sender:
+                    agents[dst].receive(m)
+        out = [m for a in agents if a.result is None for m in a.advance()]
+    return [a.result for a in agents]
+
+
 class _FakeOcp:
     """Returns dynamically consistent plans with agent-specific random speeds: inconsistent copies."""
 
@@ -118,12 +132,9 @@ def test_distributed_protocol_reaches_consistency_and_one_decision(rule, graph, 
     original = protocol.coupling_graph
     protocol.coupling_graph = lambda *a, **k: graph
     try:
-        bus = InProcessBus(agents)
         states = np.zeros((n, 5))
         states[:, 1] = 2.0 * np.arange(n)  # 2 m apart: plans never conflict
-        from common.messages import VehicleStates
-
-        results, _ = bus.run_step(VehicleStates(sender="lab", step=0, sim_time_ns=0, states=states))
+        results = _run_step(agents, VehicleStates(sender="lab", step=0, sim_time_ns=0, states=states))
     finally:
         protocol.coupling_graph = original
     # owner rule: every copy is its owner's plan (exact); Metropolis: every copy of j was within tol of

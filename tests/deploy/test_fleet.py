@@ -185,6 +185,9 @@ def test_cmpc_runs_as_one_process_against_the_same_lab(tmp_path):
     ref = simulate(formation(3, 1, cfg), cfg, "cmpc").summary
     assert summary["reached_formation"] and summary["steps"] == ref["steps"]
     assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=0.01)
+    out = tmp_path / "fleet"
+    assert cli_main(["report", str(out / "run.mcap"), "--out", str(tmp_path / "report"), "--no-figures"]) == 0
+    assert cli_main(["rerun", str(out / "run.mcap"), "--agent", "central"]) == 0
 
 
 @pytest.mark.slow
