@@ -207,18 +207,22 @@ class MultiVehicleOcp:
                                   for j in range(m)]).reshape(n_p + 1, m, STATE_DIM)
         self._u_index = np.array([[k * stage + STATE_DIM * m + INPUT_DIM * j + e for e in range(INPUT_DIM)]
                                   for k in range(n_p) for j in range(m)]).reshape(n_p, m, INPUT_DIM)
+        self._s_index = np.array([[k * stage + (STATE_DIM + INPUT_DIM) * m + o for o in range(k_obs)]
+                                  for k in range(n_p)], dtype=int).reshape(n_p, k_obs)
 
     # -- solving ----------------------------------------------------------------------------
     def solve(self, z0: np.ndarray, references: np.ndarray, weights: np.ndarray,
               obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None,
-              margin_m: float | None = None) -> OcpResult:
+              margin_m: float | None = None, hard: int = 0) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
         weights: (M,) cost weights; obstacles: (K', N_p, 2) predicted positions of up to K
         obstacles for k = 1..N_p (missing slots are parked far away); warm_states: (M, N_p+1, 5)
         initial guess (inputs read from its columns 3:5), default: along the references;
-        margin_m: added to the safety distance in this solve (default: config safety_margin_m).
+        margin_m: added to the safety distance in this solve (default: config safety_margin_m);
+        hard: the first ``hard`` obstacles are hard constraints in this solve (their slacks are
+        bounded to 0: plans that others committed to, not predictions).
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -239,6 +243,8 @@ class MultiVehicleOcp:
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[self._z_index[0]] = z0  # the initial state is fixed through its bounds
         ubw[self._z_index[0]] = z0
+        if hard:
+            ubw[self._s_index[:, :min(hard, self.k_obs)]] = 0.0
         x0 = np.clip(x0, lbw, ubw)
         t0 = time.perf_counter()
         sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)

@@ -78,6 +78,12 @@ class ControllerConfig:
     sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(6, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)
+    variant: str = _f("paper", "-", "when the outer iterations do not agree: paper (the component brakes) or "
+                      "priority (experimental: agents plan in a priority order, each avoiding the committed plans of "
+                      "the higher ones and the braking plans of the lower ones as hard constraints)",
+                      choices=("paper", "priority"))
+    priority_detour_m: float = _f(0.35, "m", "priority fallback: a blocked vehicle tries a detour this far to the right "
+                                  "of its path", lo=0.0, hi=2.0)
     dynamics_tolerance_m: float = _f(0.05, "m", "synchronized plan vs rollout of its inputs (safety is checked on the rollout)", lo=0.0)
     deadline_fraction: float = _f(0.9, "1", "real time: an agent answers within this fraction of dt_s from the state list's send time, less its WiFi delay (assumed the same back)", lo=0.05, hi=1.0)
 
@@ -109,6 +115,10 @@ class ScenarioConfig:
     approach_m: float = _f(0.4, "m", "straight final approach of generated paths", lo=0.0)
     goal_tolerance_m: float = _f(0.05, "m", "a vehicle is at its goal within this distance", lo=0.0)
     goal_tolerance_rad: float = _f(0.1, "rad", "... and this yaw error", lo=0.0)
+    deadlock_window_s: float = _f(5.0, "s", "a vehicle off its goal that has not moved for this long is in a deadlock",
+                                  lo=0.2, hi=3600.0)
+    deadlock_motion_m: float = _f(0.02, "m", "... moved: left a circle of this radius around where it stands", lo=0.0,
+                                  hi=1.0)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ SCHEMA_VERSION = 1
 PHASE_SYNC = 0
 PHASE_DECISION = 1
 PHASE_ABORT = 2  # the sender gave up this step; receivers fall back too
+PHASE_PRIORITY = 3  # priority fallback: the sender's committed plan (plans[0]) for the lower-priority neighbours
 
 
 def _all_controlled() -> np.ndarray:
@@ -50,7 +51,8 @@ class PlanMessage:
     """One protocol round of agent ``sender``: its copies of the plans of ``vehicle_ids``.
 
     vehicle_ids: V_sender (sorted); the message is for every agent of it but the sender.
-    plans: (M, N_p + 1, 5) predicted states (empty in the decision phase); phase: PHASE_SYNC or PHASE_DECISION; final: the
+    plans: (M, N_p + 1, 5) predicted states (empty in the decision phase, the sender's own plan only
+    in the priority phase); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT or PHASE_PRIORITY; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen.

@@ -47,11 +47,17 @@ class RunMetrics:
     fallbacks: int = 0
     solver_failures: int = 0
     per_step: list[dict] = field(default_factory=list)
+    _recent: list[np.ndarray] = field(default_factory=list)  # positions (N, 2) of the last deadlock window
+    stuck: np.ndarray = field(init=False)  # (N,) bool: in a deadlock now
+    ever_stuck: np.ndarray = field(init=False)  # (N,) bool
+    deadlock_time_s: float = 0.0
 
     def __post_init__(self) -> None:
         self.refs = FleetReferences(self.paths, self.cfg.vehicle.max_speed_mps)
         self.path_dev = np.zeros(self.scenario.n)
         self.speed_dev = np.zeros(self.scenario.n)
+        self.stuck = np.zeros(self.scenario.n, dtype=bool)
+        self.ever_stuck = np.zeros(self.scenario.n, dtype=bool)
 
     def at_goal(self, states: np.ndarray) -> np.ndarray:
         sc = self.cfg.scenario
@@ -66,7 +72,25 @@ class RunMetrics:
         dt_s = self.cfg.controller.dt_s
         self.record_step(rec.step, rec.step * dt_s, rec.states, list(rec.substates), list(rec.plans), counted,
                          step_compute_ms, deadline_missed=rec.deadline_missed)
+        lost = set(range(self.scenario.n)) if -1 in rec.lost else set(rec.lost)
+        self.check_deadlocks(rec.states, controlled=np.array([j not in lost for j in range(self.scenario.n)]))
         return self.check_formation((rec.step + 1) * dt_s, rec.end_states)
+
+    def check_deadlocks(self, states: np.ndarray, controlled: np.ndarray | None = None) -> None:
+        """A controlled vehicle off its goal that stayed within ``deadlock_motion_m`` of where it stands for
+        the last ``deadlock_window_s`` is in a deadlock; its time counts from the start of that window."""
+        sc, dt_s = self.cfg.scenario, self.cfg.controller.dt_s
+        window = max(int(round(sc.deadlock_window_s / dt_s)), 1)
+        self._recent = (self._recent + [states[:, :2].copy()])[-(window + 1):]
+        if len(self._recent) <= window:
+            return
+        moved = np.max([np.hypot(*(p - states[:, :2]).T) for p in self._recent], axis=0)
+        stuck = (moved <= sc.deadlock_motion_m) & ~self.at_goal(states)
+        if controlled is not None:
+            stuck &= controlled
+        self.deadlock_time_s += float(np.sum(stuck & ~self.stuck)) * window * dt_s + float(np.sum(stuck & self.stuck)) * dt_s
+        self.stuck = stuck
+        self.ever_stuck |= stuck
 
     def record_step(self, step: int, t_s: float, states: np.ndarray, substates: list[np.ndarray],
                     plans: list[np.ndarray], agent_metrics: list[AgentMetrics], step_compute_ms: float | None = None,
@@ -153,4 +177,6 @@ class RunMetrics:
             "deadline_misses": self.deadline_misses,
             "fallbacks": self.fallbacks,
             "solver_failures": self.solver_failures,
+            "deadlocks": int(self.ever_stuck.sum()),
+            "deadlock_time_s": round(self.deadlock_time_s, 9),
         }

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from common.config import Config, describe, load_config
 from common.errors import ConfigError, ScdmpcError
+from common.families import GENERATORS, family_scenario
 from common.files import write_json_atomic
 from common.scenario import Scenario, formation, load_scenario
 from deploy.args import (
@@ -35,6 +36,9 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="number of vehicles of the random formation (default 4; with --scenario: must match the file)")
     p.add_argument("--seed", type=integer, default=1, help="seed of the random start poses (default 1)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file instead of the random formation")
+    p.add_argument("--scenario-family", default=None, choices=tuple(GENERATORS), metavar="FAMILY",
+                   help=f"a seeded scenario family instead of the formation: {', '.join(GENERATORS)} "
+                        "(docs/scenarios.md)")
     p.add_argument("--duration", type=seconds, default=None, help="simulated seconds (default: sim.duration_s = 40)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file (see `scdmpc config`)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
@@ -49,7 +53,19 @@ def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
     if args.duration is not None:
         overrides.append(f"sim.duration_s={args.duration}")
     cfg = load_config(args.config, overrides)
-    if args.scenario is not None:
+    scenario = build_scenario(args, cfg)
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out} exists and is not a directory")
+    return cfg, scenario
+
+
+def build_scenario(args: argparse.Namespace, cfg: Config) -> Scenario:
+    """The run's scenario: a family, a file or the formation (``--vehicles``, ``--seed``); raise ConfigError."""
+    if args.scenario is not None and getattr(args, "scenario_family", None) is not None:
+        raise ConfigError("--scenario and --scenario-family: give one of them")
+    if getattr(args, "scenario_family", None) is not None:
+        scenario = family_scenario(args.scenario_family, args.vehicles or 4, args.seed, cfg)
+    elif args.scenario is not None:
         scenario = load_scenario(args.scenario, cfg)
         if args.vehicles is not None and args.vehicles != scenario.n:
             raise ConfigError(f"--vehicles {args.vehicles} contradicts the scenario file {args.scenario}, "
@@ -58,9 +74,7 @@ def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
                             scenario.source)
     else:
         scenario = formation(args.vehicles or 4, args.seed, cfg)
-    if args.out.exists() and not args.out.is_dir():
-        raise ConfigError(f"--out {args.out} exists and is not a directory")
-    return cfg, scenario
+    return scenario
 
 
 RESULT_KEYS = ("reached_formation", "time_to_formation_s", "collisions", "min_distance_m", "path_deviation_m",
@@ -127,6 +141,27 @@ def cmd_info(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def cmd_scenario(args: argparse.Namespace) -> int:
+    """Draw a scenario (starts, goals, reference paths) to a PNG file; print its poses as scenario TOML."""
+    from deploy.plotting import draw_scenario, pyplot, save
+
+    cfg = load_config(args.config, args.overrides)
+    scenario = build_scenario(args, cfg)
+    if args.out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {args.out}: expected a .png file")
+    if not args.out.parent.is_dir():
+        raise ConfigError(f"--out {args.out}: the folder {args.out.parent} does not exist")
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 6 * scenario.area_m[1] / scenario.area_m[0]))
+    draw_scenario(ax, scenario, scenario.paths(cfg), cfg.vehicle.length_m, cfg.vehicle.width_m)
+    ax.set_title(f"{scenario.source}, {scenario.n} vehicles, seed {scenario.seed}", fontsize=9)
+    save(fig, args.out)
+    print(f"area = [{scenario.area_m[0]}, {scenario.area_m[1]}]")
+    for s0, g in zip(scenario.starts, scenario.goals):
+        print(f"[[vehicles]]\nstart = [{s0[0]:.4f}, {s0[1]:.4f}, {s0[2]:.5f}]\ngoal = [{g[0]:.4f}, {g[1]:.4f}, {g[2]:.5f}]")
+    return EXIT_OK
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.check is not None:
         load_config(args.check)
@@ -140,6 +175,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from deploy.study import bench
 
     return bench.main(args)
+
+
+def _add_scenario_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=positive_int, default=None, help="number of vehicles (default 4)")
+    p.add_argument("--seed", type=integer, default=1, help="seed (default 1)")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
+    p.add_argument("--scenario-family", default=None, choices=tuple(GENERATORS), metavar="FAMILY",
+                   help=f"one of {', '.join(GENERATORS)} (default: the formation)")
+    p.add_argument("--config", type=Path, default=None, help="config TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    p.add_argument("--out", type=Path, required=True, help="the PNG file to write")
+    p.set_defaults(func=cmd_scenario)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -184,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     replay.add_arguments(p)
     p.set_defaults(func=replay.cmd_replay)
+    _add_scenario_parser(sub.add_parser("scenario", help="draw a scenario (family, file or formation) to a PNG; "
+                                                         "print it as scenario TOML"))
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
+from common.families import GENERATORS, family_scenario
 from common.files import write_atomic, write_json_atomic
 from deploy.args import int_list, positive_int, seconds
 from deploy.fleet.launch import PROJECT_ROOT, child_env
@@ -74,6 +75,7 @@ class ExperimentSpec:
     timeout_s: float | None
     config: str | None
     overrides: tuple[str, ...]
+    scenario_family: str | None = None  # every run on this family's scenarios (None: the formation)
 
     def grid(self) -> list[RunParams]:
         axes = [self.network.get(a) or (None,) for a in NETWORK_AXES]
@@ -132,6 +134,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fleet runtime: lab clock (default simulated; delays only change decisions in realtime)")
     p.add_argument("--time-scale", type=float, default=None, help="fleet runtime, realtime clock: wall s per simulated s")
     p.add_argument("--timeout", type=seconds, default=None, help="fleet runtime: wall seconds per run before it is stopped")
+    p.add_argument("--scenario-family", default=None, choices=tuple(GENERATORS), metavar="FAMILY",
+                   help=f"every run on this scenario family ({', '.join(GENERATORS)}; default: the formation)")
     p.add_argument("--out", type=Path, required=True, help="experiment directory (created; resumed if it exists)")
     p.add_argument("--no-figures", action="store_true", help="write results.csv and table.md only")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -150,7 +154,8 @@ def spec_from_args(args: argparse.Namespace) -> ExperimentSpec:
     return ExperimentSpec(runtime=args.runtime, controllers=tuple(args.controllers), vehicles=tuple(args.vehicles),
                           seeds=tuple(args.seeds), network=network, duration_s=args.duration, clock=args.clock,
                           time_scale=args.time_scale, timeout_s=args.timeout,
-                          config=str(args.config.resolve()) if args.config else None, overrides=tuple(args.overrides))
+                          config=str(args.config.resolve()) if args.config else None, overrides=tuple(args.overrides),
+                          scenario_family=args.scenario_family)
 
 
 def run_command(spec: ExperimentSpec, run: RunParams, out: Path) -> list[str]:
@@ -158,6 +163,8 @@ def run_command(spec: ExperimentSpec, run: RunParams, out: Path) -> list[str]:
     cmd = [sys.executable, "-m", "deploy.cli", "sim" if spec.runtime == "inprocess" else "launch",
            "--controller", run.controller, "--vehicles", str(run.vehicles), "--seed", str(run.seed),
            "--out", str(out), "--quiet"]
+    if spec.scenario_family is not None:
+        cmd += ["--scenario-family", spec.scenario_family]
     if spec.duration_s is not None:
         cmd += ["--duration", repr(spec.duration_s)]
     if spec.config:
@@ -186,7 +193,10 @@ def _validate_first(spec: ExperimentSpec) -> None:
     cfg = load_config(Path(spec.config) if spec.config else None, overrides)
     for n in spec.vehicles:
         for seed in spec.seeds:
-            formation(n, seed, cfg)
+            if spec.scenario_family is None:
+                formation(n, seed, cfg)
+            else:
+                family_scenario(spec.scenario_family, n, seed, cfg)
 
 
 def is_finished(run_dir: Path) -> bool:

@@ -114,3 +114,42 @@ def test_formation_is_reached_within_the_goal_tolerance():
     far[1, 0] += CFG.scenario.goal_tolerance_m * 1.1
     m2, _ = _two_apart("scdmpc")
     assert not m2.check_formation(1.0, far) and m2.reached_at_s is None
+
+
+def _still(m, states, steps):
+    for _ in range(steps):
+        m.check_deadlocks(states)
+
+
+def test_a_vehicle_standing_off_its_goal_for_the_window_is_a_deadlock():
+    m, sc = _two_apart("scdmpc")
+    states = _states(sc)
+    window = int(round(CFG.scenario.deadlock_window_s / CFG.controller.dt_s))
+    _still(m, states, window)  # the window is not full yet: nobody has stood for 5 s
+    assert m.summary(1)["deadlocks"] == 0
+    _still(m, states, 1)
+    _still(m, states, 4)
+    s = m.summary(1)
+    assert s["deadlocks"] == 2  # both stand off their goals
+    assert s["deadlock_time_s"] == pytest.approx(2 * (CFG.scenario.deadlock_window_s + 4 * CFG.controller.dt_s))
+
+
+def test_moving_vehicles_and_vehicles_at_their_goal_are_not_deadlocked():
+    m, sc = _two_apart("scdmpc")
+    states = _states(sc)
+    at_goal = np.zeros_like(states)
+    at_goal[:, :3] = np.array(sc.goals)
+    for k in range(60):
+        moving = states.copy()
+        moving[0, 0] += 0.01 * k  # 5 cm per second: it moves
+        moving[1] = at_goal[1]  # parked at its goal
+        m.check_deadlocks(moving)
+    assert m.summary(1)["deadlocks"] == 0 and m.summary(1)["deadlock_time_s"] == 0.0
+
+
+def test_a_vehicle_whose_agent_is_lost_is_not_a_deadlock():
+    m, sc = _two_apart("scdmpc")
+    states = _states(sc)
+    for _ in range(40):
+        m.check_deadlocks(states, controlled=np.array([True, False]))
+    assert m.summary(1)["deadlocks"] == 1

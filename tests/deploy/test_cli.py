@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from deploy.cli import main
@@ -105,3 +106,19 @@ def test_launch_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, cap
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "error" in err, err
     assert not out.exists()
+
+
+def test_scenario_draws_a_family_and_prints_it_as_a_loadable_file(tmp_path, capsys):
+    from common.config import build_config
+    from common.families import family_scenario
+    from common.scenario import load_scenario
+
+    assert main(["scenario", "--scenario-family", "swap", "--vehicles", "6", "--seed", "2",
+                 "--out", str(tmp_path / "s.png")]) == 0
+    assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "s.toml").write_text(capsys.readouterr().out)
+    cfg = build_config({}, [])
+    again, drawn = load_scenario(tmp_path / "s.toml", cfg), family_scenario("swap", 6, 2, cfg)
+    assert np.allclose(again.starts, drawn.starts, atol=1e-4) and np.allclose(again.goals, drawn.goals, atol=1e-4)
+    assert main(["scenario", "--scenario-family", "swap", "--vehicles", "2", "--out", str(tmp_path / "t.png")]) == 2
+    assert "expected 4 to 12 vehicles" in capsys.readouterr().err and not (tmp_path / "t.png").exists()

@@ -60,3 +60,14 @@ def test_deterministic_for_a_seed():
     b = simulate(formation(3, 7, cfg), cfg, "scdmpc")
     assert np.array_equal(a.trajectory, b.trajectory)
     assert {k: v for k, v in a.summary.items() if k not in timing} == {k: v for k, v in b.summary.items() if k not in timing}
+
+
+@pytest.mark.parametrize("family, n", [("corridor", 2), ("crossing", 4), ("swap", 4), ("random", 3)])
+@pytest.mark.parametrize("variant", ["paper", "priority"])
+def test_small_instance_of_each_family_in_closed_loop(family, n, variant):
+    from common.families import family_scenario
+
+    cfg = build_config({}, ["sim.duration_s=30", f"controller.variant={variant}"])
+    s = simulate(family_scenario(family, n, 1, cfg), cfg, "scdmpc").summary
+    assert s["reached_formation"] and s["collisions"] == 0 and s["deadlocks"] == 0
+    assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
