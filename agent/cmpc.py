@@ -11,13 +11,13 @@ import time
 
 import numpy as np
 
-from agent.controller import Status, StepResult
+from agent.controller import Status, StepResult, plan_command
 from agent.feasibility import check_plans
 from agent.ocp import MultiVehicleOcp
 from agent.protocol import braking_plan, shifted_plan, shifted_warm_start
 from common.config import Config
-from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
-from common.model import SPEED, STEER, VehicleModel
+from common.messages import AgentMetrics, PlanMessage, VehicleStates
+from common.model import VehicleModel
 from common.nodes import CENTRAL
 from common.scenario import FleetReferences, ReferencePath
 
@@ -79,15 +79,12 @@ class CentralController:
         else:
             plans = np.array([braking_plan(states[j], self.model, self.n_p, self.dt_s) for j in range(self.n)])
         self._prev = plans
-        dt_ns = int(round(self.dt_s * 1e9))
         metrics = AgentMetrics(sender=int(CENTRAL.wire), step=states_msg.step, computation_time_ns=time.perf_counter_ns() - t0,
                                solver_time_ns=int(res.solve_time_s * 1e9), sync_rounds=0, outer_iterations=1,
                                solver_failures=0 if res.success else 1, fallback=not feasible, deadline_missed=False,
                                inconsistency_m=0.0, neighbours=(), status="ok" if feasible else "infeasible")
-        commands = tuple(Command(sender=int(CENTRAL.wire), step=states_msg.step, vehicle_id=j,
-                                 start_time_ns=states_msg.sim_time_ns, dt_ns=dt_ns,
-                                 inputs=plans[j, 1:, SPEED:STEER + 1].copy(), plan=plans[j].copy(),
-                                 fallback=not feasible) for j in range(self.n))
+        commands = tuple(plan_command(CENTRAL, states_msg.step, j, states_msg.sim_time_ns, self.dt_s, plans[j],
+                                      not feasible) for j in range(self.n))
         return StepResult(commands=commands, metrics=metrics, plans={j: plans[j] for j in range(self.n)}, copies={})
 
     def _plans_safe(self, plans: np.ndarray) -> bool:

@@ -26,6 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
+from common.model import SPEED, STEER
 from common.nodes import Node
 
 
@@ -44,6 +45,13 @@ class StepResult:
         if len(self.commands) != 1:
             raise ValueError(f"{len(self.commands)} commands: use .commands")
         return self.commands[0]
+
+
+def plan_command(sender: Node, step: int, vehicle: int, start_time_ns: int, dt_s: float, plan: np.ndarray,
+                 fallback: bool) -> Command:
+    """The command that makes ``vehicle`` follow ``plan`` (N_p + 1, 5): its inputs in force from step 1 on."""
+    return Command(sender=int(sender.wire), step=step, vehicle_id=vehicle, start_time_ns=start_time_ns,
+                   dt_ns=int(round(dt_s * 1e9)), inputs=plan[1:, SPEED:STEER + 1].copy(), plan=plan.copy(), fallback=fallback)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.controller import Status, StepResult
+from agent.controller import Status, StepResult, plan_command
 from agent.feasibility import Feasibility, check_plans
 from agent.ocp import MultiVehicleOcp, reference_guess
 from agent.priority import higher_neighbours, priority_levels
@@ -56,7 +56,6 @@ from common.messages import (
     PHASE_PRIORITY,
     PHASE_SYNC,
     AgentMetrics,
-    Command,
     PlanMessage,
     VehicleStates,
 )
@@ -582,9 +581,7 @@ class ScdmpcAgent:
             plan = braking_plan(s.states[self.id], self.model, self.n_p, self.dt_s)
         fallback = braking or not apply
         inconsistency = self._inconsistency() if apply and s.neighbours and s.higher is None else 0.0
-        dt_ns = int(round(self.dt_s * 1e9))
-        command = Command(sender=self.id, step=s.step, vehicle_id=self.id, start_time_ns=s.sim_time_ns,
-                          dt_ns=dt_ns, inputs=plan[1:, SPEED:STEER + 1].copy(), plan=plan.copy(), fallback=fallback)
+        command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, fallback)
         status = status or ("ok" if apply else ("deadline" if deadline_missed else "infeasible"))
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
                                sync_rounds=s.sync_rounds, outer_iterations=s.outer + 1,
