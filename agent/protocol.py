@@ -496,6 +496,16 @@ class ScdmpcAgent:
         return []
 
     # -- priority fallback --------------------------------------------------------------------
+    def _braking_from_next(self, plan: np.ndarray) -> np.ndarray:
+        """Positions (N_p + 1, 2) of braking from the plan's next state: what the vehicle does if the
+        next step finds nothing better (it follows its plan for one period, then brakes)."""
+        return braking_plan(plan[1], self.model, self.n_p, self.dt_s)[:, :2]
+
+    def _brake_safe(self, a: np.ndarray, b: np.ndarray, required: float | None = None) -> bool:
+        """Two plans that stay apart even if both vehicles brake after the next period."""
+        d = self.cfg.controller.safety_distance_m if required is None else required
+        return min_distance_between_samples(self._braking_from_next(a), self._braking_from_next(b)) >= d - 1e-3
+
     def _priority_plans(self) -> dict[int, np.ndarray] | None:
         """The committed plans of every higher-priority neighbour, or None while one is missing."""
         s = self.s
@@ -510,9 +520,11 @@ class ScdmpcAgent:
 
         Every lower-priority neighbour can always brake, and I avoided its braking plan, so whatever it
         does next (a plan that avoids mine, or braking) keeps the safety distance to my plan. If no
-        plan of mine avoids all of them, I brake, which the higher ones avoided. Not safe by
-        construction: when a higher-priority vehicle brakes too, nobody checked the two braking
-        plans against each other (docs/controller.md, priority fallback). A vehicle already
+        plan of mine avoids all of them, I brake, which the higher ones avoided. A plan is taken only
+        if braking after its first period stays safe too (against the committed plans' braking after
+        their first period and against the lower ones' braking plans): so if both vehicles of a pair
+        find nothing at the next step and both brake, those are the braking plans checked here
+        (docs/controller.md, priority fallback, for the argument and what it does not cover). A vehicle already
         closer than the safety distance to one of them must not come closer (and may move away).
         If the plan along the path is blocked, a detour that keeps to the right of the path is tried
         (every agent keeps right: two vehicles that block each other head-on pass each other).
@@ -535,8 +547,14 @@ class ScdmpcAgent:
                             hard=len(hard))
             s.solver_time_ns += int(res.solve_time_s * 1e9)
             s.solver_failures += not res.success
-            if all(min_distance_between_samples(res.states[0][:, :2], p[:, :2]) >= required - 1e-3 for p in hard):
-                plan = res.states[0]
+            mine = res.states[0]
+            # the plan keeps its distance to every hard obstacle, and so does braking after one period
+            # (to the committed plans' own braking, and to the lower ones' braking plans going on)
+            if all(min_distance_between_samples(mine[:, :2], p[:, :2]) >= required - 1e-3 for p in hard) and \
+                    all(self._brake_safe(mine, p, required) for p in committed.values()) and \
+                    all(min_distance_between_samples(self._braking_from_next(mine)[:-1], b[1:, :2]) >= required - 1e-3
+                        for b in hard[len(committed):]):
+                plan = mine
                 break
         safe = plan is not None
         if plan is None:  # braking: the higher ones avoided my braking plan
