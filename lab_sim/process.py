@@ -208,17 +208,19 @@ class LabProcess:
             return self.keys.link(d.src, d.dst)
         return self.keys.command(d.dst.vehicle)
 
+    @staticmethod
+    def _dst_label(d: Delivery | Dropped) -> str:
+        """The recorded ``dst``: a command goes to the vehicle, everything else to a node."""
+        return f"vehicle/{d.dst.vehicle}" if d.link.startswith("wifi") and d.src != LAB else d.dst.path
+
     def _record_dropped(self, d: Dropped, now: int) -> None:
         self.recorder.write(self._topic(d), d.payload, link="dropped", kind=d.cause, src=d.src.path,
-                            dst=d.dst.path if d.src == LAB or d.link.startswith("eth") else f"vehicle/{d.dst.vehicle}",
-                            publish_ns=d.sent_ns, log_ns=now)
+                            dst=self._dst_label(d), publish_ns=d.sent_ns, log_ns=now)
 
     def _deliver(self, d: Delivery) -> None:
         now, topic = time.time_ns(), self._topic(d)
-        dst = d.dst.path
         if isinstance(d, CommandDelivery):
             self.core.apply_command(d.command, self.sim_now_ns())  # type: ignore[arg-type]
-            dst = f"vehicle/{d.dst.vehicle}"
         else:
             pub = self.pub(topic)
             if isinstance(d, PlanDelivery) and not pub.matching_status.matching:  # receiver not subscribed yet
@@ -229,4 +231,5 @@ class LabProcess:
                 return
             pub.put(d.payload, attachment=STAMP.pack(d.sent_ns))
         self.relay.delivered(d, now)
-        self.recorder.write(topic, d.payload, link=d.kind, src=d.src.path, dst=dst, publish_ns=d.sent_ns, log_ns=now)
+        self.recorder.write(topic, d.payload, link=d.kind, src=d.src.path, dst=self._dst_label(d), publish_ns=d.sent_ns,
+                            log_ns=now)
