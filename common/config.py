@@ -79,8 +79,9 @@ class ControllerConfig:
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(6, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)
     variant: str = _f("paper", "-", "when the outer iterations do not agree: paper (the component brakes) or "
-                      "priority (experimental: agents plan in a priority order, each avoiding the committed plans of "
-                      "the higher ones and the braking plans of the lower ones as hard constraints)",
+                      "priority (EXPERIMENTAL, not safe: collisions measured in dense swaps, docs/results.md section 5; "
+                      "agents plan in a priority order, each avoiding the committed plans of the higher ones and the "
+                      "braking plans of the lower ones as hard constraints)",
                       choices=("paper", "priority"))
     priority_detour_m: float = _f(0.35, "m", "priority fallback: a blocked vehicle tries a detour this far to the right "
                                   "of its path", lo=0.0, hi=2.0)
