@@ -4,7 +4,8 @@ It opens its own Zenoh session (client of the lab's router, multicast scouting o
 loopback endpoint), declares a liveliness token, subscribes to its vehicle's state key and to the
 per-link keys of its *current* coupling neighbours only (declared and undeclared as the graph
 changes), and drives the same controller as ``scdmpc sim`` (:func:`agent.factory.make_controller`)
-through the one interface of :mod:`agent.controller`: no branch on which controller it is. Callbacks only enqueue; the main thread does the work. The session is closed
+through the one interface of :mod:`agent.controller`: no branch on which controller it is.
+Callbacks only enqueue; the main thread does the work. The session is closed
 on every exit path; SIGTERM and SIGINT end the process cleanly, and so does the death of the
 launcher (parent process).
 """
@@ -207,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         spec = RunSpec.read(args.spec)
         if args.id is not None and not 0 <= args.id < spec.scenario.n:
             raise ConfigError(f"--id {args.id}: expected 0..{spec.scenario.n - 1}")
+        if args.central != (spec.controller == "cmpc"):
+            raise ConfigError(f"the run's controller is {spec.controller}: expected "
+                              f"{'--central' if spec.controller == 'cmpc' else '--id I'}")
     except ConfigError as exc:
         print(f"agent: error: {exc}", file=sys.stderr)
         return 2
