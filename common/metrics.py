@@ -109,7 +109,7 @@ class RunMetrics:
             self.speed_dev[j] += speed_dev[j]
         vcfg = self.cfg.vehicle
         collided = False
-        for sub in substates:
+        for sub in [states, *substates]:  # the step's start too: the first step's is the initial configuration
             if len(sub) > 1:
                 d = pairwise_distances(sub[:, :2])
                 np.fill_diagonal(d, np.inf)

@@ -284,8 +284,16 @@ def load_scenario(path: str | Path, cfg: Config) -> Scenario:
                 if dist < d_safe:
                     raise ConfigError(f"scenario file {p}: vehicles[{a}] and vehicles[{b}] {name} poses are {dist:.3f} m "
                                       f"apart, closer than the safety distance {d_safe} m")
-    return Scenario(area_m=area_t, starts=tuple(starts), goals=tuple(goals), approach_m=0.0, seed=None,
-                    source=str(p))
+    scenario = Scenario(area_m=area_t, starts=tuple(starts), goals=tuple(goals), approach_m=0.0, seed=None,
+                        source=str(p))
+    for k, path in enumerate(scenario.paths(cfg)):
+        if not _inside(path.points, area_t, 0.0):
+            out = path.points[np.argmax(np.maximum.reduce([-path.points[:, 0], path.points[:, 0] - area_t[0],
+                                                           -path.points[:, 1], path.points[:, 1] - area_t[1]]))]
+            raise ConfigError(f"scenario file {p}: vehicles[{k}]'s reference path (Dubins, turning radius "
+                              f"{cfg.scenario.turning_radius_m} m) leaves the area [0, {area_t[0]}] x [0, {area_t[1]}] "
+                              f"at ({out[0]:.3f}, {out[1]:.3f}); move the start or goal inward or turn it")
+    return scenario
 
 
 class FleetReferences:

@@ -153,3 +153,14 @@ def test_a_vehicle_whose_agent_is_lost_is_not_a_deadlock():
     for _ in range(40):
         m.check_deadlocks(states, controlled=np.array([True, False]))
     assert m.summary(1)["deadlocks"] == 1
+
+
+def test_min_distance_counts_the_initial_configuration():
+    sc = _scenario([(1.0, 1.0, 0.0), (1.0, 1.26, 0.0)], [(3.0, 1.0, 0.0), (3.0, 2.0, 0.0)])
+    m = RunMetrics(CFG, sc, sc.paths(CFG), "scdmpc")
+    start = _states(sc)
+    apart = start.copy()
+    apart[1, 1] = 1.5  # they move apart within the step
+    plans = [np.repeat(start[k:k + 1], CFG.controller.horizon_steps + 1, axis=0) for k in range(2)]
+    m.record_step(0, 0.0, start, [apart], plans, [_metrics(0), _metrics(1)])
+    assert m.min_distance_m == pytest.approx(0.26)

@@ -42,6 +42,8 @@ SCENARIOS = {
                 "[[vehicles]]\nstart = [1.1, 1.0, 0.0]\ngoal = [2.0, 3.5, 1.57]\n"),
     "extra_key": "speed = 3\n[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.57]\n",
     "bad_area": "area = [4.0, -1.0]\n[[vehicles]]\nstart = [0.5, 0.5, 0.0]\ngoal = [1.0, 3.5, 1.57]\n",
+    # start and goal inside, but the Dubins path (radius 0.5 m) turns out of the 4 m area to x = 4.1 m
+    "path_outside": "[[vehicles]]\nstart = [3.6, 1.0, 0.0]\ngoal = [3.6, 2.0, 3.14159]\n",
 }
 
 
@@ -54,6 +56,8 @@ def test_bad_scenario_files_exit_2_with_one_line_and_write_nothing(tmp_path, cap
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "error" in err
     assert not out.exists()
+    if name == "path_outside":
+        assert "reference path" in err and "leaves the area" in err
 
 
 @pytest.mark.parametrize("argv", [
