@@ -126,13 +126,16 @@ class ScenarioConfig:
 class SimConfig:
     """Plant and run settings."""
 
-    duration_s: float = _f(40.0, "s", "simulated time of a run (it ends earlier once in formation)", lo=0.0)
+    duration_s: float = _f(40.0, "s", "simulated time of a run (it ends earlier once in formation)", lo=0.01,
+                           hi=86400.0)
     plant_substeps: int = _f(10, "1", "plant integration sub-steps per controller period (50 Hz at 0.2 s)", lo=1)
-    command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0)
-    stop_deceleration_mps2: float = _f(3.0, "m/s^2", "braking of a vehicle whose agent is gone (emergency stop)", lo=0.01)
+    command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0, hi=60.0)
+    stop_deceleration_mps2: float = _f(3.0, "m/s^2", "braking of a vehicle whose agent is gone (emergency stop)", lo=0.01,
+                                       hi=50.0)
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
 
 
+MAX_LINK_DELAY_MS = 10_000.0  # a link delay or jitter beyond 10 s is an input error, not an experiment
 LINK_NAME = re.compile(r"^(wifi:\d+|eth:\d+->\d+)$")
 
 
@@ -162,6 +165,8 @@ class LinkSettings:
                 raise ConfigError(f"{where}.{k}: expected a non-negative number, got {v!r}")
             if k == "loss" and v > 1:
                 raise ConfigError(f"{where}.loss: expected a probability in [0, 1], got {v}")
+            if k != "loss" and v > MAX_LINK_DELAY_MS:
+                raise ConfigError(f"{where}.{k}: expected at most {MAX_LINK_DELAY_MS:g} ms, got {v:g}")
             values[k] = float(v)
         return replace(base or LinkSettings(), **values)
 
@@ -214,10 +219,11 @@ class LabConfig:
 
     clock: str = _f("simulated", "-", "simulated (waits for every agent) or realtime (wall-clock periods)",
                     choices=("simulated", "realtime"))
-    time_scale: float = _f(1.0, "1", "real time only: wall seconds per simulated second (2 = half speed)", lo=0.01)
-    ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1)
+    time_scale: float = _f(1.0, "1", "real time only: wall seconds per simulated second (2 = half speed)", lo=0.01,
+                           hi=100.0)
+    ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1, hi=3600.0)
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
-                               lo=0.01)
+                               lo=0.01, hi=600.0)
     untimed_first_step: bool = _f(True, "-", "real time: start the clock once every agent has answered step 0")
     inbox_capacity: int = _f(20000, "messages", "the lab's inbox; samples beyond it are dropped and counted (inbox_full)",
                              lo=100, hi=10_000_000)

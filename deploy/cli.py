@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 from common.config import Config, describe, load_config
@@ -56,7 +57,19 @@ def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
     scenario = build_scenario(args, cfg)
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
+    check_writable(args.out)
     return cfg, scenario
+
+
+def check_writable(out: Path) -> None:
+    """Fail before any work if ``out`` cannot be created or written; leaves nothing behind."""
+    base = out.resolve()
+    while not base.exists():
+        base = base.parent
+    try:
+        tempfile.TemporaryDirectory(dir=base).cleanup()
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
 
 
 def build_scenario(args: argparse.Namespace, cfg: Config) -> Scenario:

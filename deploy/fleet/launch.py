@@ -282,9 +282,12 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
     that step. on_started: called with the :class:`Fleet` once every process is up (tests).
     """
-    for ident, _ in kills or []:
+    n_steps = int(round(cfg.sim.duration_s / cfg.controller.dt_s))
+    for ident, step in kills or []:
         if controller != "scdmpc" or not 0 <= ident < scenario.n:
             raise ConfigError(f"--kill-agent {ident}: expected an agent id 0..{scenario.n - 1} of an scdmpc fleet")
+        if not 0 <= step < n_steps:
+            raise ConfigError(f"--kill-agent {ident}@{step}: expected a step 0..{n_steps - 1} of this run")
     out.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
                    cfg=cfg, scenario=scenario, out_dir=out.resolve())

@@ -103,6 +103,13 @@ def test_scenario_file_run(tmp_path):
     ["launch", "--vehicles", "3", "--kill-agent", "7@3"],
     ["launch", "--vehicles", "3", "--clock", "sundial"],
     ["launch", "--vehicles", "3", "--set", "network.links.eth:0-1.delay_ms=3"],
+    # huge finite settings are bad input, not crashes (each crashed a process before)
+    ["launch", "--vehicles", "3", "--wifi-delay", "1e303"],
+    ["launch", "--vehicles", "3", "--time-scale", "1e300"],
+    ["launch", "--vehicles", "3", "--set", "sim.command_timeout_s=1e300"],
+    ["launch", "--vehicles", "3", "--set", "lab.step_timeout_s=1e300"],
+    ["launch", "--vehicles", "3", "--set", "sim.duration_s=0"],
+    ["launch", "--vehicles", "3", "--kill-agent", "1@500"],
 ])
 def test_launch_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, capsys, argv):
     out = tmp_path / "out"
@@ -126,3 +133,10 @@ def test_scenario_draws_a_family_and_prints_it_as_a_loadable_file(tmp_path, caps
     assert np.allclose(again.starts, drawn.starts, atol=1e-4) and np.allclose(again.goals, drawn.goals, atol=1e-4)
     assert main(["scenario", "--scenario-family", "swap", "--vehicles", "2", "--out", str(tmp_path / "t.png")]) == 2
     assert "expected 4 to 12 vehicles" in capsys.readouterr().err and not (tmp_path / "t.png").exists()
+
+
+@pytest.mark.parametrize("command", ["sim", "launch"])
+def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys, command):
+    assert main([command, "--vehicles", "2", "--out", "/proc/scdmpc-no/such", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot write there" in err
