@@ -214,6 +214,7 @@ class ScdmpcAgent:
         self.s: StepState | None = None  # the current step
         self._early: dict[int, list[PlanMessage]] = {}  # messages of steps not begun yet
         self._aborts: set[int] = set()  # steps for which a neighbour sent an abort notice
+        self._graph_cache: tuple[tuple, CouplingGraph] | None = None
 
     @property
     def step(self) -> int:
@@ -224,9 +225,14 @@ class ScdmpcAgent:
         return self.s.neighbours if self.s is not None else ()
 
     def _graph(self, states_msg: VehicleStates) -> CouplingGraph:
-        cc = self.cfg.coupling
-        return coupling_graph(np.asarray(states_msg.states, dtype=float)[:, :2], cc.radius_m, cc.max_degree,
-                              states_msg.controlled_mask())
+        """The coupling graph of a state list, built once (the shell asks for the neighbours first)."""
+        key = (states_msg.step, np.asarray(states_msg.states, dtype=float).tobytes(), states_msg.controlled_mask().tobytes())
+        if self._graph_cache is None or self._graph_cache[0] != key:
+            cc = self.cfg.coupling
+            graph = coupling_graph(np.asarray(states_msg.states, dtype=float)[:, :2], cc.radius_m, cc.max_degree,
+                                   states_msg.controlled_mask())
+            self._graph_cache = (key, graph)
+        return self._graph_cache[1]
 
     def neighbours_at(self, states_msg: VehicleStates) -> tuple[int, ...]:
         return self._graph(states_msg).neighbours(self.id)
@@ -501,10 +507,6 @@ class ScdmpcAgent:
         next step finds nothing better (it follows its plan for one period, then brakes)."""
         return braking_plan(plan[1], self.model, self.n_p, self.dt_s)[:, :2]
 
-    def _brake_safe(self, a: np.ndarray, b: np.ndarray, required: float | None = None) -> bool:
-        """Two plans that stay apart even if both vehicles brake after the next period."""
-        d = self.cfg.controller.safety_distance_m if required is None else required
-        return min_distance_between_samples(self._braking_from_next(a), self._braking_from_next(b)) >= d - 1e-3
 
     def _priority_plans(self) -> dict[int, np.ndarray] | None:
         """The committed plans of every higher-priority neighbour, or None while one is missing."""
@@ -538,6 +540,7 @@ class ScdmpcAgent:
         required = min(cc.safety_distance_m, now)  # never closer than the safety distance, or than now
         margin = min(cc.safety_distance_m + cc.safety_margin_m, max(now - 0.005, 0.0)) - cc.safety_distance_m
         ocp = self.solvers.get(1, len(obstacles))
+        committed_brakes = {q: self._braking_from_next(p) for q, p in committed.items()}
         ref = s.path_references[self.id]
         plan = None
         for offset in (0.0, cc.priority_detour_m):
@@ -549,11 +552,11 @@ class ScdmpcAgent:
             s.solver_failures += not res.success
             mine = res.states[0]
             # the plan keeps its distance to every hard obstacle, and so does braking after one period
-            # (to the committed plans' own braking, and to the lower ones' braking plans going on)
+            # (to the committed plans' own braking after one period, and to the lower ones' braking plans going on)
+            then = self._braking_from_next(mine)
+            later = [committed_brakes[q] for q in committed] + [b[1:, :2] for b in hard[len(committed):]]
             if all(min_distance_between_samples(mine[:, :2], p[:, :2]) >= required - 1e-3 for p in hard) and \
-                    all(self._brake_safe(mine, p, required) for p in committed.values()) and \
-                    all(min_distance_between_samples(self._braking_from_next(mine)[:-1], b[1:, :2]) >= required - 1e-3
-                        for b in hard[len(committed):]):
+                    all(min_distance_between_samples(then[:len(b)], b) >= required - 1e-3 for b in later):
                 plan = mine
                 break
         safe = plan is not None

@@ -17,7 +17,6 @@ clock), the in-process simulation (:mod:`deploy.inprocess`, an in-memory bus), a
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -281,7 +280,3 @@ def lab_summary(metrics: RunMetrics, seed: int | None, *, clock: str, time_scale
     summary["network_config"] = network.to_dict()
     summary["recorded_messages"] = recorded_messages
     return summary
-
-
-def finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None
