@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from agent.cmpc import CentralController
+from agent.committed import CommittedAgent
 from agent.controller import Controller
 from agent.protocol import ScdmpcAgent, SolverBank
 from common.config import Config
@@ -12,7 +13,8 @@ from common.scenario import ReferencePath
 
 def make_controller(kind: str, node: Node, paths: list[ReferencePath], cfg: Config, solvers: object | None = None,
                     solve_log: dict[int, list[float]] | None = None) -> Controller:
-    """The controller ``kind`` (``scdmpc`` or ``cmpc``) for ``node``; solvers: a shared
+    """The controller ``kind`` (``scdmpc`` or ``cmpc``) for ``node`` (SCDMPC: the ``controller.variant``
+    agent, :class:`agent.committed.CommittedAgent` or :class:`agent.protocol.ScdmpcAgent`); solvers: a shared
     :class:`agent.protocol.SolverBank` (SCDMPC; built and pre-built here if None)."""
     if kind == "cmpc":
         if node != CENTRAL:
@@ -24,4 +26,6 @@ def make_controller(kind: str, node: Node, paths: list[ReferencePath], cfg: Conf
         raise ValueError(f"an SCDMPC controller runs as an agent node, not {node}")
     if solvers is None:
         solvers = SolverBank.for_fleet(cfg, len(paths), solve_log)
+    if cfg.controller.variant == "committed":
+        return CommittedAgent(node.vehicle, paths, cfg, solvers)  # type: ignore[arg-type]
     return ScdmpcAgent(node.vehicle, paths, cfg, solvers)  # type: ignore[arg-type]

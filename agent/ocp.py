@@ -79,8 +79,12 @@ class MultiVehicleOcp:
     """OCP over ``n_vehicles`` coupled vehicles; see the module docstring for the formulation."""
 
     def __init__(self, model: VehicleModel, cfg: ControllerConfig, n_vehicles: int,
-                 pairs: list[tuple[int, int]] | None = None, n_obstacles: int = 0, solver: str | None = None):
+                 pairs: list[tuple[int, int]] | None = None, n_obstacles: int = 0, solver: str | None = None,
+                 tube: bool = False):
         self.model = model
+        # committed variant: every vehicle keeps within a tube around a given trajectory, and avoids every
+        # obstacle (not only vehicle 0, as in the local OCP of the paper variant)
+        self.tube = tube
         self.cfg = cfg
         self.m = n_vehicles
         self.np_ = cfg.horizon_steps
@@ -108,7 +112,13 @@ class MultiVehicleOcp:
         p_w = ca.SX.sym("w", m)
         p_obs = ca.SX.sym("obs", 2 * k_obs * n_p)  # [k][m][x, y], k = 1..Np
         d2 = ca.SX.sym("d_safe_sq")  # squared safety distance enforced in this solve
-        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2)
+        p_tube = ca.SX.sym("tube", 2 * m * n_p if self.tube else 0)  # [k][j][x, y], k = 1..Np: the tubes' centre lines
+        rho2 = ca.SX.sym("tube_radius_sq", 1 if self.tube else 0)
+        # tube OCP: one squared distance per vehicle pair and per (vehicle, obstacle), each pair's own margin
+        n_pair_d = len(self.pairs) if self.tube else 0
+        pair_d2 = ca.SX.sym("pair_d_sq", n_pair_d)
+        obs_d2 = ca.SX.sym("obs_d_sq", m * k_obs if self.tube else 0)
+        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2, p_tube, rho2, pair_d2, obs_d2)
 
         def ref(k: int, j: int) -> ca.SX:  # k in 1..Np
             base = ((k - 1) * m + j) * 4
@@ -144,14 +154,35 @@ class MultiVehicleOcp:
                     add_g(du[0], -rate[0], rate[0], False)
                     add_g(du[1], -rate[1], rate[1], False)
             if k >= 1:
-                for a, b in self.pairs:
+                for e, (a, b) in enumerate(self.pairs):
                     dx = z[STATE_DIM * a] - z[STATE_DIM * b]
                     dy = z[STATE_DIM * a + 1] - z[STATE_DIM * b + 1]
-                    add_g(dx * dx + dy * dy - d2, 0.0, ca.inf, False)
+                    add_g(dx * dx + dy * dy - (pair_d2[e] if self.tube else d2), 0.0, ca.inf, False)
+                if self.tube:
+                    for j in range(m):
+                        c = p_tube[2 * ((k - 1) * m + j):2 * ((k - 1) * m + j) + 2]
+                        add_g(rho2[0] - (z[STATE_DIM * j] - c[0]) ** 2 - (z[STATE_DIM * j + 1] - c[1]) ** 2, 0.0, ca.inf,
+                              False)
                 if k < n_p:
+                    for j in (range(m) if self.tube else range(min(m, 1))):
+                        for o in range(k_obs):
+                            ob = obs(k, o)
+                            need = obs_d2[j * k_obs + o] if self.tube else d2
+                            add_g((z[STATE_DIM * j] - ob[0]) ** 2 + (z[STATE_DIM * j + 1] - ob[1]) ** 2 + ss[k][o] - need,
+                                  0.0, ca.inf, False)
+
+        def midpoint_constraints(k: int, z_next: ca.SX) -> None:
+            """Tube OCP: the safety distance also halfway between samples k and k+1 (the straight line
+            between them), written with the stage's own dynamics so that it stays a stage-k constraint."""
+            mid = [(zs[k][STATE_DIM * j:STATE_DIM * j + 2] + z_next[STATE_DIM * j:STATE_DIM * j + 2]) / 2 for j in range(m)]
+            for e, (a, b) in enumerate(self.pairs):
+                d = mid[a] - mid[b]
+                add_g(d[0] ** 2 + d[1] ** 2 - pair_d2[e], 0.0, ca.inf, False)
+            if 1 <= k < n_p - 1:
+                for j in range(m):
                     for o in range(k_obs):
-                        ob = obs(k, o)
-                        add_g((z[0] - ob[0]) ** 2 + (z[1] - ob[1]) ** 2 + ss[k][o] - d2, 0.0, ca.inf, False)
+                        d = mid[j] - (obs(k, o) + obs(k + 1, o)) / 2
+                        add_g(d[0] ** 2 + d[1] ** 2 + ss[k][o] - obs_d2[j * k_obs + o], 0.0, ca.inf, False)
 
         for k in range(n_p + 1):
             w.append(zs[k])
@@ -170,6 +201,8 @@ class MultiVehicleOcp:
                 for e in range(STATE_DIM * m):
                     add_g(zs[k + 1][e] - z_next[e], 0.0, 0.0, True)
             path_constraints(k)
+            if self.tube and k < n_p:
+                midpoint_constraints(k, z_next)
             # cost terms of stage k
             for j in range(m):
                 zj = zs[k][STATE_DIM * j:STATE_DIM * (j + 1)]
@@ -210,10 +243,36 @@ class MultiVehicleOcp:
         self._s_index = np.array([[k * stage + (STATE_DIM + INPUT_DIM) * m + o for o in range(k_obs)]
                                   for k in range(n_p)], dtype=int).reshape(n_p, k_obs)
 
+    def _margin_parameters(self, margin_m: float | None, pair_margins_m: np.ndarray | None,
+                           obstacle_margins_m: np.ndarray | None) -> list[np.ndarray]:
+        if not self.tube:
+            return []
+        base = self.cfg.safety_margin_m if margin_m is None else margin_m
+        pairs = np.full(len(self.pairs), base) if pair_margins_m is None else np.asarray(pair_margins_m, float)
+        obs = np.full((self.m, self.k_obs), base) if obstacle_margins_m is None else \
+            np.asarray(obstacle_margins_m, float).reshape(self.m, -1)
+        padded = np.full((self.m, self.k_obs), base)
+        padded[:, :min(obs.shape[1], self.k_obs)] = obs[:, :self.k_obs]
+        d = self.cfg.safety_distance_m
+        return [(d + pairs) ** 2, ((d + padded) ** 2).ravel()]
+
+    def _tube_parameters(self, z0: np.ndarray, tube: tuple[np.ndarray, float] | None) -> list[np.ndarray]:
+        if not self.tube:
+            if tube is not None:
+                raise ValueError("a tube was given to an OCP built without one (tube=True)")
+            return []
+        if tube is None:  # no tube: a radius that never binds
+            return [np.tile(z0[:, :2], (self.np_, 1)).ravel(), [FAR_AWAY_M ** 2]]
+        centres, radius = tube
+        centres = np.asarray(centres, dtype=float).reshape(self.m, self.np_, 2)
+        return [np.transpose(centres, (1, 0, 2)).ravel(), [float(radius) ** 2]]
+
     # -- solving ----------------------------------------------------------------------------
     def solve(self, z0: np.ndarray, references: np.ndarray, weights: np.ndarray,
               obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None,
-              margin_m: float | None = None, hard: int = 0) -> OcpResult:
+              margin_m: float | None = None, hard: int = 0, tube: tuple[np.ndarray, float] | None = None,
+              stop_at_end: bool = False, pair_margins_m: np.ndarray | None = None,
+              obstacle_margins_m: np.ndarray | None = None) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
@@ -222,7 +281,11 @@ class MultiVehicleOcp:
         initial guess (inputs read from its columns 3:5), default: along the references;
         margin_m: added to the safety distance in this solve (default: config safety_margin_m);
         hard: the first ``hard`` obstacles are hard constraints in this solve (their slacks are
-        bounded to 0: plans that others committed to, not predictions).
+        bounded to 0: plans that others committed to, not predictions); tube: (centres (M, N_p, 2) for
+        k = 1..N_p, radius [m]): every vehicle keeps within the radius of its centre at every k (a tube
+        OCP only, which also makes every vehicle avoid the obstacles; none given: no tube); stop_at_end: every vehicle stands still at k = N_p;
+        pair_margins_m (pairs,), obstacle_margins_m (M, K): a tube OCP's margin per vehicle pair and per
+        (vehicle, obstacle slot), default margin_m.
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -233,7 +296,9 @@ class MultiVehicleOcp:
             obs[:k] = obstacles[:k]
         p = np.concatenate([z0.ravel(), np.transpose(references, (1, 0, 2)).ravel(), np.asarray(weights, float),
                             np.transpose(obs, (1, 0, 2)).ravel(),
-                            [(self.cfg.safety_distance_m + (self.cfg.safety_margin_m if margin_m is None else margin_m)) ** 2]])
+                            [(self.cfg.safety_distance_m + (self.cfg.safety_margin_m if margin_m is None else margin_m)) ** 2],
+                            *self._tube_parameters(z0, tube),
+                            *self._margin_parameters(margin_m, pair_margins_m, obstacle_margins_m)])
         if warm_states is None:
             warm_states = reference_guess(z0, references)
         x0 = np.zeros(self.n_w)
@@ -245,6 +310,9 @@ class MultiVehicleOcp:
         ubw[self._z_index[0]] = z0
         if hard:
             ubw[self._s_index[:, :min(hard, self.k_obs)]] = 0.0
+        if stop_at_end:
+            lbw[self._z_index[n_p, :, SPEED]] = 0.0
+            ubw[self._z_index[n_p, :, SPEED]] = 0.0
         x0 = np.clip(x0, lbw, ubw)
         t0 = time.perf_counter()
         sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)

@@ -45,15 +45,12 @@ import numpy as np
 from agent.controller import Status, StepResult, plan_command
 from agent.feasibility import Feasibility, check_plans
 from agent.ocp import MultiVehicleOcp, reference_guess
-from agent.priority import higher_neighbours, priority_levels
 from agent.sync import average, metropolis_weights, owner_weights, spread, unwrap_like
 from common.config import Config
-from common.geometry import min_distance_between_samples
 from common.graph import CouplingGraph, coupling_graph
 from common.messages import (
     PHASE_ABORT,
     PHASE_DECISION,
-    PHASE_PRIORITY,
     PHASE_SYNC,
     AgentMetrics,
     PlanMessage,
@@ -74,18 +71,22 @@ class SolverBank:
     def __init__(self, model: VehicleModel, cfg: Config, solve_log: dict[int, list[float]] | None = None):
         self.model, self.cfg = model, cfg
         self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
-        self._ocps: dict[tuple[int, int], MultiVehicleOcp] = {}
+        self._ocps: dict[tuple[int, int, bool], MultiVehicleOcp] = {}
 
-    def slots(self, m: int) -> int:
-        """Obstacle slots of an m-vehicle problem: a single vehicle also avoids its coupled neighbours'
-        plans as obstacles in the priority fallback."""
+    def slots(self, m: int, tube: bool = False) -> int:
+        """Obstacle slots of an m-vehicle problem (the committed variant's tube OCP: its hard slots)."""
         cc = self.cfg.controller
-        return cc.obstacle_slots + (self.cfg.coupling.max_degree if m == 1 and cc.variant == "priority" else 0)
+        return cc.committed_slots if tube else cc.obstacle_slots
 
-    def get(self, m: int, n_obstacles: int = 0) -> MultiVehicleOcp:
-        key = (m, min(n_obstacles, self.slots(m)))
+    def get(self, m: int, n_obstacles: int = 0, tube: bool = False) -> MultiVehicleOcp:
+        """The m-vehicle OCP with room for ``n_obstacles`` (at most its slots); tube: the committed
+        variant's single-vehicle OCP with a tube and hard obstacles."""
+        slots = min(n_obstacles, self.slots(m, tube))
+        if tube and slots:  # the committed variant's OCPs come with no or all slots (unused ones parked): half
+            slots = self.slots(m, tube)  # as many solvers to build at start-up (agents are ready sooner)
+        key = (m, slots, tube)
         if key not in self._ocps:
-            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1])
+            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube)
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
             self._ocps[key] = ocp
@@ -95,15 +96,18 @@ class SolverBank:
     def for_fleet(cfg: Config, n_vehicles: int, solve_log: dict[int, list[float]] | None = None) -> SolverBank:
         """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now."""
         bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)
-        bank.prebuild(min(n_vehicles, cfg.coupling.max_degree + 1))
+        if cfg.controller.variant == "committed":
+            bank.prebuild(min(n_vehicles, cfg.controller.committed_cluster_max), tube=True)
+        else:
+            bank.prebuild(min(n_vehicles, cfg.coupling.max_degree + 1))
         return bank
 
-    def prebuild(self, max_vehicles: int) -> float:
+    def prebuild(self, max_vehicles: int, tube: bool = False) -> float:
         """Build every solver for 1..max_vehicles vehicles now (start-up); returns the seconds it took."""
         t0 = time.perf_counter()
         for m in range(1, max_vehicles + 1):
-            for k in range(self.slots(m) + 1):
-                self.get(m, k)
+            for k in ((0, self.slots(m, tube)) if tube else range(self.slots(m) + 1)):
+                self.get(m, k, tube)
         return time.perf_counter() - t0
 
 
@@ -127,14 +131,6 @@ def shifted_warm_start(model: VehicleModel, state: np.ndarray, prev: np.ndarray,
     repeated), clipped to the limits, rolled out from the current state (both controllers use it)."""
     inputs = np.vstack([prev[2:, SPEED:STEER + 1], prev[-1:, SPEED:STEER + 1]])
     return model.rollout(state, np.clip(inputs, model.input_lower, model.input_upper), dt_s)
-
-
-def _offset_right(reference: np.ndarray, offset_m: float) -> np.ndarray:
-    """A reference (T, 4) [x, y, yaw, v] moved ``offset_m`` to the right of its own heading."""
-    out = np.array(reference, dtype=float)
-    out[:, 0] += offset_m * np.sin(out[:, 2])
-    out[:, 1] -= offset_m * np.cos(out[:, 2])
-    return out
 
 
 def braking_plan(state: np.ndarray, model: VehicleModel, steps: int, dt_s: float) -> np.ndarray:
@@ -192,7 +188,6 @@ class StepState:
     flag: bool = False  # infeasible or inconsistent (the OR flooded in the decision phase)
     path_references: dict[int, np.ndarray] = field(default_factory=dict)  # the outer-0 references (paths)
     first_warm: dict[int, np.ndarray] = field(default_factory=dict)  # the outer-0 warm starts
-    higher: tuple[int, ...] | None = None  # priority fallback: the neighbours whose plans I wait for
     inbox: dict[tuple[int, int], dict[tuple[int, int], PlanMessage]] = field(default_factory=dict)  # (outer, phase) ->
 
 
@@ -299,11 +294,6 @@ class ScdmpcAgent:
                 if msgs is not None:
                     out += self._decision_round(msgs)
                     progressed = True
-            elif s.higher is not None:
-                plans = self._priority_plans()
-                if plans is not None:
-                    out += self._priority_solve(plans)
-                    progressed = True
         if self.result is None and now_ns is not None and s.deadline_ns is not None and now_ns > s.deadline_ns:
             self._finish(apply=False, deadline_missed=True)
             out.append(self._message(PHASE_ABORT, 0))  # neighbours still waiting for me stop waiting
@@ -318,10 +308,6 @@ class ScdmpcAgent:
             return Status(-1, False, "idle", 0, 0, (), ())
         if self.result is not None:
             return Status(s.step, True, "decided", 0, s.outer, s.neighbours, ())
-        if s.higher is not None:
-            have = s.inbox.get((s.outer, PHASE_PRIORITY), {})
-            return Status(s.step, False, "priority", 0, s.outer, s.neighbours,
-                          tuple(q for q in s.higher if (q, 0) not in have))
         phase, code, ph = ("sync", PHASE_SYNC, s.sync) if not s.sync.done else ("decision", PHASE_DECISION, s.decision)
         have = s.inbox.get((s.outer, code), {})
         waiting = tuple(q for q in s.neighbours if (q, ph.round) not in have and q not in ph.final_from)
@@ -401,8 +387,6 @@ class ScdmpcAgent:
         ids = np.array(s.nodes, dtype=np.int64)  # also the recipients (all but me), in every phase
         if phase == PHASE_SYNC:
             plans = np.array([s.copies[j] for j in s.nodes])
-        elif phase == PHASE_PRIORITY:
-            plans = s.copies[self.id][None]
         else:
             plans = np.zeros((0, self.n_p + 1, 5))
         return PlanMessage(sender=self.id, step=s.step, outer=s.outer, round=rnd, phase=phase, vehicle_ids=ids,
@@ -495,78 +479,8 @@ class ScdmpcAgent:
         if s.outer + 1 < self.cfg.controller.max_outer_iterations:
             s.outer += 1
             return self._start_outer()
-        if self.cfg.controller.variant == "priority" and s.neighbours:
-            s.higher = higher_neighbours(s.graph, priority_levels(s.graph), self.id)
-            return []  # advance() plans as soon as the higher-priority neighbours' plans are in
         self._finish(apply=False)
         return []
-
-    # -- priority fallback --------------------------------------------------------------------
-    def _braking_from_next(self, plan: np.ndarray) -> np.ndarray:
-        """Positions (N_p + 1, 2) of braking from the plan's next state: what the vehicle does if the
-        next step finds nothing better (it follows its plan for one period, then brakes)."""
-        return braking_plan(plan[1], self.model, self.n_p, self.dt_s)[:, :2]
-
-
-    def _priority_plans(self) -> dict[int, np.ndarray] | None:
-        """The committed plans of every higher-priority neighbour, or None while one is missing."""
-        s = self.s
-        box = s.inbox.get((s.outer, PHASE_PRIORITY), {})
-        if any((q, 0) not in box for q in s.higher):
-            return None
-        return {q: box[(q, 0)].plans[0] for q in s.higher}
-
-    def _priority_solve(self, committed: dict[int, np.ndarray]) -> list[PlanMessage]:
-        """Plan my vehicle alone along its path, avoiding (hard) the committed plans of the higher-priority
-        neighbours and the braking plans of the lower-priority ones, then commit it to my neighbours.
-
-        Every lower-priority neighbour can always brake, and I avoided its braking plan, so whatever it
-        does next (a plan that avoids mine, or braking) keeps the safety distance to my plan. If no
-        plan of mine avoids all of them, I brake, which the higher ones avoided. A plan is taken only
-        if braking after its first period stays safe too (against the committed plans' braking after
-        their first period and against the lower ones' braking plans): so if both vehicles of a pair
-        find nothing at the next step and both brake, those are the braking plans checked here
-        (docs/controller.md, priority fallback, for the argument and what it does not cover). A vehicle already
-        closer than the safety distance to one of them must not come closer (and may move away).
-        If the plan along the path is blocked, a detour that keeps to the right of the path is tried
-        (every agent keeps right: two vehicles that block each other head-on pass each other).
-        """
-        s = self.s
-        lower = [q for q in s.neighbours if q not in committed]
-        hard = [*committed.values(), *(braking_plan(s.states[q], self.model, self.n_p, self.dt_s) for q in lower)]
-        obstacles = np.array([p[1:, :2] for p in hard] + list(s.obstacles)).reshape(-1, self.n_p, 2)
-        cc = self.cfg.controller
-        now = min(float(np.hypot(*(p[0, :2] - s.states[self.id, :2]))) for p in hard)
-        required = min(cc.safety_distance_m, now)  # never closer than the safety distance, or than now
-        margin = min(cc.safety_distance_m + cc.safety_margin_m, max(now - 0.005, 0.0)) - cc.safety_distance_m
-        ocp = self.solvers.get(1, len(obstacles))
-        committed_brakes = {q: self._braking_from_next(p) for q, p in committed.items()}
-        ref = s.path_references[self.id]
-        plan = None
-        for offset in (0.0, cc.priority_detour_m):
-            refs = ref if offset == 0.0 else _offset_right(ref, offset)
-            warm = s.first_warm[self.id] if offset == 0.0 else reference_guess(s.states[self.id][None], refs[None])[0]
-            res = ocp.solve(s.states[self.id][None], refs[None], np.ones(1), obstacles, warm[None], margin_m=margin,
-                            hard=len(hard))
-            s.solver_time_ns += int(res.solve_time_s * 1e9)
-            s.solver_failures += not res.success
-            mine = res.states[0]
-            # the plan keeps its distance to every hard obstacle, and so does braking after one period
-            # (to the committed plans' own braking after one period, and to the lower ones' braking plans going on)
-            then = self._braking_from_next(mine)
-            later = [committed_brakes[q] for q in committed] + [b[1:, :2] for b in hard[len(committed):]]
-            if all(min_distance_between_samples(mine[:, :2], p[:, :2]) >= required - 1e-3 for p in hard) and \
-                    all(min_distance_between_samples(then[:len(b)], b) >= required - 1e-3 for b in later):
-                plan = mine
-                break
-        safe = plan is not None
-        if plan is None:  # braking: the higher ones avoided my braking plan
-            plan = braking_plan(s.states[self.id], self.model, self.n_p, self.dt_s)
-        s.copies = {self.id: plan, **committed}
-        s.sync_rounds += 1  # the commit message: one more round for the lower-priority neighbours
-        out = [self._message(PHASE_PRIORITY, 0)]
-        self._finish(apply=True, status="priority" if safe else "priority brake", braking=not safe)
-        return out
 
     def _inconsistency(self) -> float:
         """Largest position gap between my copy of a neighbour and the neighbour's own latest copy."""
@@ -601,7 +515,7 @@ class ScdmpcAgent:
             # outer iterations, and in real time that makes the next deadline harder to meet.
             plan = braking_plan(s.states[self.id], self.model, self.n_p, self.dt_s)
         fallback = braking or not apply
-        inconsistency = self._inconsistency() if apply and s.neighbours and s.higher is None else 0.0
+        inconsistency = self._inconsistency() if apply and s.neighbours else 0.0
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, fallback)
         status = status or ("ok" if apply else ("deadline" if deadline_missed else "infeasible"))
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,

@@ -78,13 +78,19 @@ class ControllerConfig:
     sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
     max_sync_rounds: int = _f(80, "rounds", "synchronization rounds per outer iteration before giving up", lo=1)
     max_outer_iterations: int = _f(6, "1", "solve-synchronize-check iterations per step (Alg. 3)", lo=1)
-    variant: str = _f("paper", "-", "when the outer iterations do not agree: paper (the component brakes) or "
-                      "priority (EXPERIMENTAL, not safe: collisions measured in dense swaps, docs/results.md section 5; "
-                      "agents plan in a priority order, each avoiding the committed plans of the higher ones and the "
-                      "braking plans of the lower ones as hard constraints)",
-                      choices=("paper", "priority"))
-    priority_detour_m: float = _f(0.35, "m", "priority fallback: a blocked vehicle tries a detour this far to the right "
-                                  "of its path", lo=0.0, hi=2.0)
+    variant: str = _f("committed", "-", "committed (default: agents re-plan in a per-step priority order against the plans "
+                      "every vehicle committed to, safe by construction; docs/controller.md) or paper (the paper's Alg. 3: "
+                      "synchronize, check, re-plan; the component brakes when the outer iterations do not agree)",
+                      choices=("committed", "paper"))
+    committed_tube_m: float = _f(0.2, "m", "committed: a new plan keeps within this of the vehicle's committed plan at every "
+                                 "sample (vehicles whose committed plans stay 2x this plus d_safe apart re-plan in parallel)",
+                                 lo=0.01, hi=2.0)
+    committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
+                              "(every plan is verified against all of them afterwards)", lo=1, hi=16)
+    plan_tolerance_m: float = _f(0.01, "m", "committed: a vehicle farther than this from where its committed plan says is "
+                                 "off its plan (its plan is void; the others near it hold theirs)", lo=0.0)
+    committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters of at "
+                                    "most this many (one cooperative OCP, solved by the cluster's smallest id)", lo=1, hi=8)
     dynamics_tolerance_m: float = _f(0.05, "m", "synchronized plan vs rollout of its inputs (safety is checked on the rollout)", lo=0.0)
     deadline_fraction: float = _f(0.9, "1", "real time: an agent answers within this fraction of dt_s from the state list's send time, less its WiFi delay (assumed the same back)", lo=0.05, hi=1.0)
 

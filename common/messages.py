@@ -16,7 +16,8 @@ SCHEMA_VERSION = 1
 PHASE_SYNC = 0
 PHASE_DECISION = 1
 PHASE_ABORT = 2  # the sender gave up this step; receivers fall back too
-PHASE_PRIORITY = 3  # priority fallback: the sender's committed plan (plans[0]) for the lower-priority neighbours
+PHASE_CLUSTER = 4  # committed variant: a cluster leader's plans (aligned with vehicle_ids, its members) for this step
+PHASE_COMMIT = 3  # committed variant: the plan the sender applies this step (plans[0]); round: its depth in the priority order
 
 
 def _all_controlled() -> np.ndarray:
@@ -52,7 +53,7 @@ class PlanMessage:
 
     vehicle_ids: V_sender (sorted); the message is for every agent of it but the sender.
     plans: (M, N_p + 1, 5) predicted states (empty in the decision phase, the sender's own plan only
-    in the priority phase); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT or PHASE_PRIORITY; final: the
+    in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT or PHASE_COMMIT; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen.

@@ -48,6 +48,15 @@ class InProcessBus:
         self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
+    def _deliver(self, queue: list[tuple[int, bytes]]) -> None:
+        for _stamp, raw in queue:
+            msg = codec.decode(raw, PlanMessage)
+            self.messages += 1
+            for dst in msg.vehicle_ids.tolist():
+                k = self.by_vehicle.get(dst)
+                if dst != msg.sender and k is not None:
+                    self.controllers[k].receive(msg)
+
     def run_step(self, states_msg: VehicleStates) -> tuple[list[StepResult], list[float]]:
         """Run one protocol step to completion; returns results and per-controller virtual times [ms]."""
         payload = codec.encode(states_msg)
@@ -81,6 +90,7 @@ class InProcessBus:
                 out = c.advance()
                 clock[k] += time.perf_counter_ns() - t0
                 queue += [(clock[k], codec.encode(m)) for m in out]
+        self._deliver(queue)  # the last round's messages (e.g. commits the next step needs)
         return [c.result for c in self.controllers], [t * 1e-6 for t in clock]  # type: ignore[misc]
 
 

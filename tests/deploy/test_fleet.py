@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.committed import interaction_radii_m
 from common import codec
 from common.config import build_config
-from common.graph import coupling_graph
 from common.keys import Keys
 from common.messages import VehicleStates
 from common.runspec import RunSpec
@@ -75,14 +75,14 @@ def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path)
     scene = next(m for m in msgs if m.topic == "/viz/scene").json()
     assert len(scene["entities"]) == 3 and scene["entities"][0]["cubes"]
 
-    # scoping: every relayed plan went between two vehicles coupled in that step's graph
+    # scoping: every relayed commit went between two vehicles within the sending radius in that step
     truth = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/truth")}
     keys = Keys(run_meta["run_id"])
+    sending = interaction_radii_m(cfg)[1]
     for m in eth:
         src, dst = keys.link_ends(m.topic)
-        states = truth[m.message.step]
-        g = coupling_graph(states.states[:, :2], cfg.coupling.radius_m, cfg.coupling.max_degree, states.controlled_mask())
-        assert dst in g.neighbours(src), (m.message.step, src, dst)
+        xy = truth[m.message.step].states[:, :2]
+        assert np.hypot(*(xy[src] - xy[dst])) < sending, (m.message.step, src, dst)
 
 
 def test_measured_delays_match_the_configured_delays(tmp_path):

@@ -31,7 +31,7 @@ def test_head_on_both_vehicles_yield(controller):
 
 def test_scdmpc_equals_cmpc_when_fully_coupled_with_uniform_weights():
     cfg = build_config({}, ["coupling.radius_m=100", "coupling.obstacle_radius_m=100", "coupling.max_degree=2",
-                            "controller.neighbour_weight=1.0"])
+                            "controller.neighbour_weight=1.0", "controller.variant=paper"])
     sc = formation(3, 2, cfg)
     a = simulate(sc, cfg, "scdmpc")
     b = simulate(sc, cfg, "cmpc")
@@ -63,7 +63,7 @@ def test_deterministic_for_a_seed():
 
 
 @pytest.mark.parametrize("family, n", [("corridor", 2), ("crossing", 4), ("swap", 4), ("random", 3)])
-@pytest.mark.parametrize("variant", ["paper", "priority"])
+@pytest.mark.parametrize("variant", ["paper", "committed"])
 def test_small_instance_of_each_family_in_closed_loop(family, n, variant):
     from common.families import family_scenario
 

@@ -21,7 +21,7 @@ from mcap.writer import Writer
 from common import codec
 from common.config import build_config
 from common.keys import Keys
-from common.messages import AgentMetrics, PlanMessage, StepRecord, VehicleStates
+from common.messages import PHASE_CLUSTER, AgentMetrics, PlanMessage, StepRecord, VehicleStates
 from common.nodes import Node
 from common.scenario import Scenario, formation
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
@@ -124,11 +124,11 @@ def test_rerun_catches_a_deliberately_altered_message(simulated_run, tmp_path, c
         if target["done"] or keys.link_ends(topic) != (0, 1):
             return None
         msg = codec.decode(data)
-        if msg.step < 10 or msg.phase != 0 or msg.round != 0 or 1 not in msg.vehicle_ids.tolist():
+        if msg.phase != PHASE_CLUSTER or 1 not in msg.vehicle_ids.tolist():
             return None
         target.update(done=True, step=msg.step)
         plans = msg.plans.copy()
-        # 1 cm on one predicted position of agent 0's copy of vehicle 1, which agent 1 averages (owner rule)
+        # 1 cm on one predicted position of the plan that cluster leader 0 made for vehicle 1, which agent 1 applies
         plans[list(msg.vehicle_ids).index(1), 5, 0] += 0.01
         return codec.encode(PlanMessage(**{**msg.__dict__, "plans": plans}))
 

@@ -1,0 +1,405 @@
+"""The committed-plan variant of SCDMPC (the default, ``controller.variant = "committed"``), as a pure state machine.
+
+Every vehicle always has a *committed plan*: a trajectory over the horizon that ends at a standstill
+and that it follows unless it commits a new one. The invariant is that all committed plans keep the
+safety distance pairwise (at the samples and between them). A step keeps it, for agent i:
+
+1. i's committed plan C_i is its previous plan shifted by one period (it ends at rest, so the shift
+   appends a standing state); the others' committed plans C_q are their commit messages of the
+   previous step, shifted the same way. At step 0 every committed plan is the braking plan of the
+   vehicle's state (all agents derive the same from the state list).
+2. Two vehicles *conflict* when their committed plans come closer than ``d_safe + 2 rho`` (rho =
+   ``controller.committed_tube_m``): a new plan keeps within rho of its committed plan at every
+   sample (the tube), so two vehicles that do not conflict may re-plan at the same time and still
+   keep d_safe. Conflicting vehicles form *clusters* of at most ``controller.committed_cluster_max``
+   (:func:`clusters`: components of the conflict graph, split greedily in id order), the same in
+   every agent. The cluster's *leader* (its smallest id) solves one cooperative OCP for the whole
+   cluster (the paper's local cooperative problem, with all weights 1), with every member inside its
+   tube and at rest at the end, and the plans of the conflicting vehicles outside the cluster as hard
+   constraints: the new plans of the clusters ranked before it (smaller leader id), which it waits
+   for, and the committed plans of the others. Its plans are synchronized by construction: one
+   agent computed them and sends them to the members (``PHASE_CLUSTER``), so every copy is exact.
+3. The feasibility check (:meth:`CommittedAgent._verify`): each member's plan is the rollout of its
+   inputs, ends at rest, keeps within its tube and keeps the safety distance (or, to a vehicle already
+   closer, does not come closer) to every other member's plan and to every plan outside, at the
+   samples, and less ``BETWEEN_SLACK_M`` (5 mm) on the straight lines between them. If it fails,
+   the whole cluster keeps its committed plans (status ``hold``), which are safe against everyone: the
+   clusters before it checked against them, the clusters after it check against whatever it commits,
+   and the others stay within their tubes.
+4. Every member commits the plan it applies (one ``PHASE_COMMIT`` message, to every vehicle within
+   the sending radius) and the step is decided.
+
+So no step of any agent can break the invariant, whatever the solver does: collisions are excluded
+by construction (at the 0.2 s samples, and within 5 mm on the straight lines between them, with the
+model as the plant), and a decision persists: a vehicle that committed to pass first stays in the others'
+constraints at the next step. An agent waits for at most the clusters it conflicts with, so its
+rounds per step are bounded by how many vehicles are near it, not by N; nothing is flooded through
+the graph.
+
+Expected outcomes are status values: ``ok`` (a new plan), ``hold`` (the cluster kept its committed
+plans: its plan failed the check), ``hold void`` (a vehicle in range, or mine, is farther than
+``controller.plan_tolerance_m`` from where its committed plan says: that plan is void), ``deadline``
+(a message it waited for did not come in time; a late commit of the previous step is waited for
+like one of the step) or an abort reason: all keep the committed plan.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from agent.controller import Status, StepResult, plan_command
+from agent.protocol import SolverBank, braking_plan
+from common.config import Config
+from common.geometry import min_distance_between_samples
+from common.messages import PHASE_CLUSTER, PHASE_COMMIT, AgentMetrics, PlanMessage, VehicleStates
+from common.model import SPEED, STEER, VehicleModel
+from common.nodes import Node
+from common.scenario import FleetReferences, ReferencePath
+
+TUBE_SLACK_M = 1e-3  # a verified plan keeps within rho + this of its committed plan
+SAFETY_SLACK_M = 1e-4  # ... and within this of the safety distance at the samples (the solver's tolerance)
+BETWEEN_SLACK_M = 5e-3  # ... and within this between the samples, where the OCP does not look (half the 1 cm that
+# the evaluation allows; the plant's arc differs from the straight line between samples by < 3 mm at the limits)
+
+
+def interaction_radii_m(cfg: Config) -> tuple[float, float]:
+    """(hearing, sending) radius: vehicles farther apart than the hearing radius cannot conflict
+    within the horizon (both committed plans stay within v_max T of their start), and a vehicle
+    within my hearing radius now was within my sending radius one period ago."""
+    cc, v = cfg.controller, cfg.vehicle.max_speed_mps
+    hearing = 2 * v * cc.horizon_steps * cc.dt_s + cc.safety_distance_m + 2 * cc.committed_tube_m + 0.01
+    return hearing, hearing + 2 * v * cc.dt_s
+
+
+def shifted_committed(plan: np.ndarray) -> np.ndarray:
+    """A plan (T+1, 5) that ends at rest, one period later: the first state dropped, the last repeated."""
+    last = plan[-1].copy()
+    last[SPEED] = 0.0
+    return np.vstack([plan[1:], last[None]])
+
+
+def conflict_threshold_m(cfg: Config) -> float:
+    """Committed plans closer than this must not be re-planned at the same time (two tubes + d_safe)."""
+    cc = cfg.controller
+    return cc.safety_distance_m + 2 * (cc.committed_tube_m + TUBE_SLACK_M) + SAFETY_SLACK_M
+
+
+def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int, tuple[int, ...]]:
+    """Adjacency {vehicle: conflicting vehicles} of plans {vehicle: (T+1, >=2)} that come closer than
+    the threshold (between the samples too)."""
+    ids = sorted(plans)
+    xy = np.array([plans[j][:, :2] for j in ids]).reshape(len(ids), -1, 2)
+    adj: dict[int, list[int]] = {j: [] for j in ids}
+    if len(ids) < 2:
+        return {j: () for j in ids}
+    # sampled distances bound the between-sample ones from above; look closer only at near pairs
+    sampled = np.hypot(*(xy[:, None] - xy[None]).transpose(3, 0, 1, 2)).min(axis=2)
+    step_m = float(np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).max()) if xy.shape[1] > 1 else 0.0
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            if sampled[a, b] < threshold_m + step_m and \
+                    min_distance_between_samples(xy[a], xy[b]) < threshold_m:
+                adj[ids[a]].append(ids[b])
+                adj[ids[b]].append(ids[a])
+    return {j: tuple(v) for j, v in adj.items()}
+
+
+def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int) -> list[tuple[int, ...]]:
+    """Clusters (sorted, in leader order) of the vehicles ``members``: in id order, each vehicle not yet
+    taken starts a cluster and takes its not yet taken conflicting vehicles breadth first, smallest id
+    first, up to ``max_size``. Every agent that knows the same plans derives the same clusters."""
+    eligible, taken = set(members), set()
+    out = []
+    for v in sorted(eligible):
+        if v in taken:
+            continue
+        group, frontier = [v], [v]
+        taken.add(v)
+        while frontier and len(group) < max_size:
+            nxt = []
+            for u in frontier:
+                for q in sorted(adj.get(u, ())):
+                    if q in eligible and q not in taken and len(group) < max_size:
+                        group.append(q)
+                        taken.add(q)
+                        nxt.append(q)
+            frontier = nxt
+        out.append(tuple(sorted(group)))
+    return out
+
+
+@dataclass
+class CommitStep:
+    """Everything agent i knows and has done in one step; created by :meth:`CommittedAgent.begin_step`."""
+
+    step: int
+    sim_time_ns: int
+    deadline_ns: int | None
+    states: np.ndarray  # (N, 5)
+    controlled: np.ndarray  # (N,) bool: an agent controls the vehicle
+    in_range: tuple[int, ...]  # vehicles within the hearing radius (whose commits I listen to)
+    recipients: tuple[int, ...]  # vehicles within the sending radius (who get my commit)
+    committed: dict[int, np.ndarray] = field(default_factory=dict)  # vehicle -> committed plan (me, known ones in range)
+    missing: tuple[int, ...] = ()  # vehicles in range whose previous commit has not arrived (yet)
+    void: tuple[int, ...] = ()  # vehicles (me included) that are not where their committed plan says
+    conflicts: dict[int, tuple[int, ...]] = field(default_factory=dict)  # the conflict graph of the known plans
+    cluster: tuple[int, ...] = ()  # my cluster; its leader is cluster[0]
+    higher: tuple[int, ...] = ()  # leader: vehicles of clusters before mine that conflict with it
+    inbox: dict[int, PlanMessage] = field(default_factory=dict)  # this step's commits by sender
+    plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
+    solver_time_ns: int = 0
+    solver_failures: int = 0
+    solves: int = 0
+    compute_ns: int = 0
+
+    @property
+    def leader(self) -> int:
+        return self.cluster[0]
+
+
+class CommittedAgent:
+    """Agent ``agent_id`` of the committed-plan variant (implements :class:`agent.controller.Controller`)."""
+
+    def __init__(self, agent_id: int, paths: list[ReferencePath], cfg: Config, solvers: SolverBank | None = None):
+        self.id = agent_id
+        self.node = Node.agent(agent_id)
+        self.vehicles = (agent_id,)
+        self.cfg = cfg
+        self.model = VehicleModel(cfg.vehicle)
+        self.solvers = solvers or SolverBank(self.model, cfg)
+        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
+        self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
+        self.hearing_m, self.sending_m = interaction_radii_m(cfg)
+        self.result: StepResult | None = None
+        self.s: CommitStep | None = None
+        self._plans: dict[int, tuple[int, np.ndarray]] = {}  # vehicle -> (step, plan it applied), me included
+        self._early: dict[int, list[PlanMessage]] = {}
+
+    # -- the Controller interface -----------------------------------------------------------
+    def neighbours_at(self, states_msg: VehicleStates) -> tuple[int, ...]:
+        return self._within(np.asarray(states_msg.states, dtype=float), self.hearing_m)
+
+    def begin_step(self, states_msg: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]:
+        """Start a step: committed plans, conflicts, clusters; plans at once if nothing is to be waited for."""
+        t0 = time.perf_counter_ns()
+        self.result = None
+        states = np.asarray(states_msg.states, dtype=float)
+        self.refs.update(states, states_msg.sim_time_ns * 1e-9)
+        self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,
+                            states=states, controlled=states_msg.controlled_mask(),
+                            in_range=self._within(states, self.hearing_m),
+                            recipients=self._within(states, self.sending_m))
+        self._classify()
+        for msg in self._early.pop(self.s.step, []):
+            self.receive(msg)
+        self._early = {k: v for k, v in self._early.items() if k > self.s.step}
+        self.s.compute_ns += time.perf_counter_ns() - t0
+        return self.advance()
+
+    def receive(self, msg: PlanMessage) -> None:
+        """Keep a commit or the leader's plans (any order); messages of later steps wait for their step."""
+        s = self.s
+        if msg.sender == self.id or msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER) or (s is not None and msg.step < s.step):
+            return
+        if s is None or msg.step > s.step:
+            self._early.setdefault(msg.step, []).append(msg)
+        if msg.phase == PHASE_CLUSTER:
+            if s is not None and msg.step == s.step and self.id in msg.vehicle_ids.tolist() \
+                    and len(msg.plans) == len(msg.vehicle_ids):
+                s.plans_msg = msg
+            return
+        if len(msg.plans) != 1:
+            return
+        known = self._plans.get(msg.sender)
+        if known is None or known[0] <= msg.step:
+            self._plans[msg.sender] = (msg.step, np.asarray(msg.plans[0], dtype=float))
+        if s is None:
+            return
+        if msg.step == s.step:
+            s.inbox[msg.sender] = msg
+        elif msg.step == s.step - 1 and msg.sender in s.missing and self.result is None:
+            self._classify()  # a late commit of the previous step: now I know that plan
+
+    def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
+        """Plan (leader) or take the leader's plans (member) as soon as what is needed is there."""
+        s = self.s
+        if self.result is not None or s is None:
+            return []
+        if s.deadline_ns is not None and now_ns is not None and now_ns >= s.deadline_ns:
+            return self._hold("deadline", deadline_missed=True)
+        if self._waiting_for():
+            return []
+        t0 = time.perf_counter_ns()
+        if self.id not in s.committed or s.void:
+            out = self._hold("hold void")
+        elif s.leader == self.id:
+            out = self._lead()
+        else:
+            msg = s.plans_msg
+            ids = msg.vehicle_ids.tolist()
+            plan = np.asarray(msg.plans[ids.index(self.id)], dtype=float)
+            out = self._decide(plan, "hold" if msg.infeasible else "ok", held=msg.infeasible, depth=msg.round + 1)
+        s.compute_ns += time.perf_counter_ns() - t0
+        self._stamp_time()
+        return out
+
+    def abort_step(self, reason: str) -> list[PlanMessage]:
+        """Give the step up: keep the committed plan and commit it."""
+        if self.result is not None or self.s is None:
+            return []
+        return self._hold(reason)
+
+    def status(self) -> Status:
+        s = self.s
+        if s is None:
+            return Status(-1, False, "idle", 0, 0, (), ())
+        if self.result is not None:
+            return Status(s.step, True, "decided", 0, 0, s.in_range, ())
+        return Status(s.step, False, "commit", 0, 0, s.in_range, self._waiting_for())
+
+    # -- internals --------------------------------------------------------------------------
+    def _waiting_for(self) -> tuple[int, ...]:
+        s = self.s
+        if s.missing:
+            return s.missing
+        if self.id not in s.committed or s.void:
+            return ()
+        if s.leader != self.id:
+            return () if s.plans_msg is not None else (s.leader,)
+        return tuple(q for q in s.higher if q not in s.inbox)
+
+    def _within(self, states: np.ndarray, radius_m: float) -> tuple[int, ...]:
+        d = np.hypot(*(states[:, :2] - states[self.id, :2]).T)
+        return tuple(int(q) for q in np.flatnonzero(d < radius_m) if q != self.id)
+
+    def _classify(self) -> None:
+        """Committed plans (missing and void ones), the conflict graph, my cluster and whom it waits for."""
+        s = self.s
+        tol = self.cfg.controller.plan_tolerance_m
+        s.committed, missing, void = {}, [], []
+        for q in (self.id, *s.in_range):
+            prev = self._plans.get(q)
+            if s.step == 0 or not s.controlled[q]:
+                # nobody has planned yet (or the vehicle stops by itself): braking, derived by all alike
+                s.committed[q] = braking_plan(s.states[q], self.model, self.n_p, self.dt_s)
+            elif prev is None or prev[0] != s.step - 1:
+                missing.append(q)
+            elif np.hypot(*(prev[1][1, :2] - s.states[q, :2])) > tol:
+                void.append(q)  # the vehicle is not where its plan says: that plan is void
+            else:
+                s.committed[q] = shifted_committed(prev[1])
+        s.missing, s.void = tuple(missing), tuple(void)
+        s.conflicts = conflict_graph(s.committed, conflict_threshold_m(self.cfg))
+        planners = [q for q in s.committed if s.controlled[q]]
+        groups = clusters(s.conflicts, planners, self.cfg.controller.committed_cluster_max)
+        leader_of = {q: g[0] for g in groups for q in g}
+        s.cluster = next((g for g in groups if self.id in g), (self.id,))
+        s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())
+                                 if q not in s.cluster and q in leader_of and leader_of[q] < s.leader}))
+
+    def _outside(self) -> dict[int, np.ndarray]:
+        """Every plan outside my cluster that its plans must keep away from: the new plans of the clusters
+        before mine that conflict with it, the committed plans of everyone else."""
+        s = self.s
+        plans = {q: c for q, c in s.committed.items() if q not in s.cluster}
+        plans.update({q: np.asarray(s.inbox[q].plans[0], dtype=float) for q in s.higher})
+        return plans
+
+    def _lead(self) -> list[PlanMessage]:
+        """Solve the cluster's OCP, check it, send the members their plans and commit mine."""
+        s, cc = self.s, self.cfg.controller
+        members = list(s.cluster)
+        outside = self._outside()
+        mine = np.array([s.committed[j] for j in members])  # (M, T+1, 5)
+        near = sorted(((min(min_distance_between_samples(c[:, :2], p[:, :2]) for c in mine), q)
+                       for q, p in outside.items() if any(q in s.conflicts.get(j, ()) for j in members)))
+        near = near[:cc.committed_slots]
+        hard = np.array([outside[q][1:, :2] for _, q in near]).reshape(-1, self.n_p, 2)
+        # each pair's margin: the full safety margin, or what the committed plans leave of it (so that the
+        # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible)
+        def margin(a: np.ndarray, b: np.ndarray) -> float:
+            gap = np.hypot(*(a[1:, :2] - b[1:, :2]).T).min() - cc.safety_distance_m - SAFETY_SLACK_M
+            return float(np.clip(gap, 0.0, cc.safety_margin_m))
+
+        ocp = self.solvers.get(len(members), len(hard), tube=True)
+        pair_margins = np.array([margin(mine[a], mine[b]) for a, b in ocp.pairs])
+        obstacle_margins = np.array([[margin(mine[a], outside[q]) for _, q in near] for a in range(len(members))])
+        refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
+        res = ocp.solve(s.states[members], refs, np.ones(len(members)), hard, mine, hard=len(hard),
+                        tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
+                        obstacle_margins_m=obstacle_margins.reshape(len(members), len(near)))
+        s.solver_time_ns += int(res.solve_time_s * 1e9)
+        s.solves += 1
+        s.solver_failures += not res.success
+        plans = self.model.rollout_many(s.states[members], res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
+        held = not self._verify(members, mine, plans, outside)
+        if held:
+            plans = mine
+        depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
+        out = []
+        if len(members) > 1:
+            out.append(PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
+                                   vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True,
+                                   infeasible=held))
+        own = plans[members.index(self.id)]
+        return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray, outside: dict[int, np.ndarray]) -> bool:
+        """The feasibility check: every member's plan ends at rest, keeps within its tube, and keeps the
+        safety distance (or, to a vehicle already closer, does not come closer) to every other member's
+        plan and to every plan outside the cluster."""
+        cc = self.cfg.controller
+        if not np.all(np.isfinite(plans)) or np.abs(plans[:, -1, SPEED]).max() > 1e-9:
+            return False
+        if np.hypot(*(plans[:, 1:, :2] - mine[:, 1:, :2]).transpose(2, 0, 1)).max() > cc.committed_tube_m + TUBE_SLACK_M:
+            return False
+
+        def keeps(new_a: np.ndarray, new_b: np.ndarray, old_a: np.ndarray, old_b: np.ndarray) -> bool:
+            before = np.hypot(*(old_a[:, :2] - old_b[:, :2]).T).min()
+            sampled = np.hypot(*(new_a[:, :2] - new_b[:, :2]).T).min()
+            between = min_distance_between_samples(new_a[:, :2], new_b[:, :2])
+            required = min(cc.safety_distance_m, before)
+            return sampled >= required - SAFETY_SLACK_M and between >= required - BETWEEN_SLACK_M
+
+        m = len(members)
+        if not all(keeps(plans[a], plans[b], mine[a], mine[b]) for a in range(m) for b in range(a + 1, m)):
+            return False
+        return all(keeps(plans[a], other, mine[a], other) for a in range(m) for other in outside.values())
+
+    def _hold(self, status: str, deadline_missed: bool = False) -> list[PlanMessage]:
+        """Keep my committed plan (brake if it is void); a leader tells its members to keep theirs."""
+        s = self.s
+        plan = s.committed.get(self.id)
+        if plan is None or self.id in s.void:
+            plan = braking_plan(s.states[self.id], self.model, self.n_p, self.dt_s)
+        out = []
+        if s.leader == self.id and len(s.cluster) > 1:
+            held = np.array([s.committed.get(j, braking_plan(s.states[j], self.model, self.n_p, self.dt_s))
+                             for j in s.cluster])
+            out.append(PlanMessage(sender=self.id, step=s.step, outer=0, round=0, phase=PHASE_CLUSTER,
+                                   vehicle_ids=np.array(s.cluster, dtype=np.int64), plans=held, final=True,
+                                   infeasible=True))
+        out += self._decide(plan, status, held=True, deadline_missed=deadline_missed, depth=0)
+        self._stamp_time()
+        return out
+
+    def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,
+                deadline_missed: bool = False) -> list[PlanMessage]:
+        s = self.s
+        self._plans[self.id] = (s.step, plan)
+        command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
+        metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
+                               sync_rounds=depth + 1, outer_iterations=max(s.solves, 1),
+                               solver_failures=s.solver_failures, fallback=held, deadline_missed=deadline_missed,
+                               inconsistency_m=0.0, neighbours=s.conflicts.get(self.id, ()), status=status)
+        self.result = StepResult(commands=(command,), metrics=metrics, plans={self.id: plan}, copies={self.id: plan})
+        ids = np.array(sorted((self.id, *s.recipients)), dtype=np.int64)
+        return [PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
+                            plans=plan[None].copy(), final=True, infeasible=held)]
+
+    def _stamp_time(self) -> None:
+        if self.result is not None and self.s is not None:
+            self.result.metrics = replace(self.result.metrics, computation_time_ns=self.s.compute_ns)
