@@ -1,0 +1,178 @@
+"""The committed-plan variant: its orderings (conflicts, clusters), its plans, and its invariant in closed loop."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent.committed import (
+    CommittedAgent,
+    clusters,
+    conflict_graph,
+    conflict_threshold_m,
+    interaction_radii_m,
+    shifted_committed,
+)
+from agent.factory import make_controller
+from agent.protocol import ScdmpcAgent, braking_plan
+from common.config import build_config
+from common.families import family_scenario
+from common.geometry import min_distance_between_samples
+from common.model import SPEED, VehicleModel
+from common.nodes import Node
+from common.scenario import Scenario
+from deploy.inprocess import InProcessBus, build_controllers
+from lab_sim.core import LabCore
+
+CFG = build_config({}, [])
+
+
+@st.composite
+def graphs(draw):
+    n = draw(st.integers(1, 12))
+    edges = draw(st.sets(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=30))
+    adj: dict[int, set[int]] = {j: set() for j in range(n)}
+    for a, b in edges:
+        if a != b:
+            adj[a].add(b)
+            adj[b].add(a)
+    return {j: tuple(sorted(v)) for j, v in adj.items()}
+
+
+@settings(max_examples=200, deadline=None)
+@given(graphs(), st.integers(1, 6), st.randoms())
+def test_clusters_partition_the_planners_into_connected_groups_the_same_in_every_agent(adj, size, rnd):
+    members = list(adj)
+    groups = clusters(adj, members, size)
+    flat = [v for g in groups for v in g]
+    assert sorted(flat) == sorted(members)  # a partition
+    assert all(1 <= len(g) <= size for g in groups)
+    assert [g[0] for g in groups] == sorted(g[0] for g in groups)  # leaders in order
+    for g in groups:  # connected through conflicts, so the leader's OCP couples them all
+        seen, todo = {g[0]}, [g[0]]
+        while todo:
+            u = todo.pop()
+            for q in adj[u]:
+                if q in g and q not in seen:
+                    seen.add(q)
+                    todo.append(q)
+        assert seen == set(g)
+    shuffled = list(members)
+    rnd.shuffle(shuffled)
+    shuffled_adj = {j: tuple(rnd.sample(list(adj[j]), len(adj[j]))) for j in shuffled}
+    assert clusters(shuffled_adj, shuffled, size) == groups  # order of the data does not matter
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 2.0), st.floats(-np.pi, np.pi))
+def test_two_standing_vehicles_conflict_exactly_when_closer_than_the_threshold(d, angle):
+    a = np.zeros((16, 5))
+    b = np.zeros((16, 5))
+    b[:, 0], b[:, 1] = d * np.cos(angle), d * np.sin(angle)
+    limit = conflict_threshold_m(CFG)
+    adj = conflict_graph({0: a, 1: b}, limit)
+    assert (1 in adj[0]) == (d < limit) and (0 in adj[1]) == (1 in adj[0])
+
+
+def test_the_shifted_committed_plan_stands_at_its_end():
+    model = VehicleModel(CFG.vehicle)
+    plan = braking_plan(np.array([0.0, 0.0, 0.0, 0.8, 0.1]), model, 15, 0.2)
+    shifted = shifted_committed(plan)
+    assert shifted.shape == plan.shape and np.array_equal(shifted[:-1], plan[1:])
+    assert shifted[-1, SPEED] == 0.0 and np.array_equal(shifted[-1, :3], plan[-1, :3])
+
+
+def test_the_hearing_radius_covers_every_pair_that_can_conflict():
+    hearing, sending = interaction_radii_m(CFG)
+    reach = CFG.vehicle.max_speed_mps * CFG.controller.horizon_steps * CFG.controller.dt_s
+    assert hearing > 2 * reach + conflict_threshold_m(CFG) - 2 * 1e-3 and sending > hearing
+
+
+def test_the_variant_selects_the_controller():
+    paths = family_scenario("crossing", 2, 1, CFG).paths(CFG)
+    assert isinstance(make_controller("scdmpc", Node.agent(0), paths, CFG), CommittedAgent)
+    paper = build_config({}, ["controller.variant=paper"])
+    assert isinstance(make_controller("scdmpc", Node.agent(0), paths, paper), ScdmpcAgent)
+
+
+def _closed_loop(scenario: Scenario, cfg, steps: int, check) -> LabCore:
+    """Run the committed variant step by step; ``check(step, controllers)`` after every step."""
+    core = LabCore(cfg, scenario, "scdmpc")
+    bus = InProcessBus(build_controllers("scdmpc", scenario, cfg))
+    for c in bus.controllers:
+        core.agent_up(c.node)
+    for step in range(steps):
+        states = core.begin_step(step)
+        results, clocks = bus.run_step(states)
+        for c, r in zip(bus.controllers, results):
+            for cmd in r.commands:
+                core.apply_command(cmd, states.sim_time_ns)
+            core.add_metrics(c.node, r.metrics)
+        check(step, bus.controllers)
+        if core.finish_step(core.advance_plant(), step_compute_ms=max(clocks)).over:
+            break
+    return core
+
+
+@pytest.mark.parametrize("family, n", [("swap", 4), ("crossing", 4)])
+def test_the_applied_plans_keep_the_safety_distance_pairwise_at_every_step(family, n):
+    """The invariant, checked independently of the controller's own check: every two applied plans."""
+    d_safe = CFG.controller.safety_distance_m
+    worst = []
+
+    def check(step, controllers):
+        plans = [c.result.plans[c.id] for c in controllers]
+        assert all(abs(p[-1, SPEED]) < 1e-9 for p in plans), step  # every plan ends at rest
+        for a in range(n):
+            for b in range(a + 1, n):
+                worst.append(min_distance_between_samples(plans[a][:, :2], plans[b][:, :2]))
+                assert worst[-1] >= d_safe - 5e-3 - 1e-9, (step, a, b, worst[-1])
+
+    core = _closed_loop(family_scenario(family, n, 1, CFG), CFG, 150, check)
+    summary = core.metrics.summary(1)
+    assert summary["reached_formation"] and summary["deadlocks"] == 0 and summary["collisions"] == 0
+    assert min(worst) < d_safe + 0.05  # the check was not vacuous: the plans came close
+
+
+def test_the_symmetric_head_on_pair_is_resolved_every_step():
+    """Two vehicles on one line towards each other (corridor, 2): each step decided by one cluster solve,
+    no hold, and both reach their goals."""
+    statuses = set()
+
+    def check(step, controllers):
+        statuses.update(c.result.metrics.status for c in controllers)
+        assert all(c.result.metrics.outer_iterations <= 1 for c in controllers)
+
+    core = _closed_loop(family_scenario("corridor", 2, 1, CFG), CFG, 150, check)
+    summary = core.metrics.summary(1)
+    assert summary["reached_formation"] and summary["deadlocks"] == 0
+    assert summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+    assert statuses == {"ok"}
+
+
+def test_a_cluster_whose_plan_fails_the_check_holds_its_committed_plans(monkeypatch):
+    """A solver that returns nonsense: every cluster holds, and the vehicles still keep their distance."""
+    import agent.ocp as ocp_module
+
+    real = ocp_module.MultiVehicleOcp.solve
+    calls = {"n": 0}
+
+    def sometimes_broken(self, *args, **kwargs):
+        res = real(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:  # every third solve: drive straight ahead at full speed
+            states = res.states.copy()
+            states[:, 1:, SPEED] = CFG.vehicle.max_speed_mps
+            return ocp_module.OcpResult(states, True, "broken", 1, res.solve_time_s, res.cost)
+        return res
+
+    monkeypatch.setattr(ocp_module.MultiVehicleOcp, "solve", sometimes_broken)
+    held = []
+
+    def check(step, controllers):
+        held.extend(c.result.metrics.status for c in controllers if c.result.metrics.fallback)
+
+    core = _closed_loop(family_scenario("crossing", 4, 2, CFG), CFG, 60, check)
+    summary = core.metrics.summary(2)
+    assert held and set(held) == {"hold"}
+    assert summary["collisions"] == 0 and summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
