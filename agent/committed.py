@@ -170,7 +170,7 @@ class CommittedAgent:
         self.cfg = cfg
         self.model = VehicleModel(cfg.vehicle)
         self.solvers = solvers or SolverBank(self.model, cfg)
-        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
+        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps, replan=cfg)
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
         self.hearing_m, self.sending_m = interaction_radii_m(cfg)
         self.result: StepResult | None = None

@@ -92,7 +92,10 @@ class MultiVehicleOcp:
         self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
         choice = solver or cfg.solver
         if choice == "auto":
-            choice = "fatrop" if n_vehicles <= cfg.solver_fatrop_max_vehicles else "ipopt"
+            # the committed variant's tube OCPs: ipopt (measured: fatrop ran to 1001 iterations, 7-8 s, on
+            # 6-vehicle clusters in crossing N = 8, its max_iter not bounding its restoration phase; ipopt
+            # solved the same problems in at most 24 iterations, 162 ms)
+            choice = "ipopt" if tube or n_vehicles > cfg.solver_fatrop_max_vehicles else "fatrop"
         self.solver_name = choice
         self._build()
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)

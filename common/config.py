@@ -61,7 +61,7 @@ class ControllerConfig:
     safety_margin_m: float = _f(0.02, "m", "added to the safety distance inside the OCP", lo=0.0)
     obstacle_slots: int = _f(2, "1", "non-neighbour vehicles avoided as predicted obstacles", lo=0, hi=8)
     obstacle_penalty: float = _f(1000.0, "1/m^2", "weight of the obstacle slack (soft constraint)", lo=0.0)
-    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to solver_fatrop_max_vehicles, else ipopt), fatrop, ipopt",
+    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to solver_fatrop_max_vehicles, else ipopt; ipopt for the committed variant's OCPs), fatrop, ipopt",
                      choices=("auto", "fatrop", "ipopt"))
     solver_fatrop_max_vehicles: int = _f(6, "vehicles", "auto: the largest problem solved with fatrop (beyond it, ipopt)",
                                          lo=1, hi=64)
@@ -122,6 +122,8 @@ class ScenarioConfig:
     approach_m: float = _f(0.4, "m", "straight final approach of generated paths", lo=0.0)
     goal_tolerance_m: float = _f(0.05, "m", "a vehicle is at its goal within this distance", lo=0.0)
     goal_tolerance_rad: float = _f(0.1, "rad", "... and this yaw error", lo=0.0)
+    replan_after_s: float = _f(2.0, "s", "a vehicle resting at the end of its path outside the goal tolerance this long "
+                               "gets a new reference path from where it stands (committed variant; 0: never)", lo=0.0, hi=600.0)
     deadlock_window_s: float = _f(5.0, "s", "a vehicle off its goal that has not moved for this long is in a deadlock",
                                   lo=0.2, hi=3600.0)
     deadlock_motion_m: float = _f(0.02, "m", "... moved: left a circle of this radius around where it stands", lo=0.0,

@@ -32,7 +32,9 @@ class ReferencePath:
     brake at a to stop exactly at the goal.
     """
 
-    def __init__(self, points: np.ndarray, speed_mps: float, decel_mps2: float):
+    def __init__(self, points: np.ndarray, speed_mps: float, decel_mps2: float,
+                 area_m: tuple[float, float] | None = None):
+        self.area_m = area_m  # the scenario's area, if known (where a re-planned path must stay)
         self.points = np.asarray(points, dtype=float)
         self.s = self.points[:, 3]
         self.length_m = float(self.s[-1])
@@ -130,7 +132,7 @@ class Scenario:
 
     def paths(self, cfg: Config) -> list[ReferencePath]:
         """Reference path of each vehicle: Dubins start -> (goal - approach along yaw), then straight."""
-        return [_make_path(s, g, self.approach_m, cfg) for s, g in zip(self.starts, self.goals)]
+        return [_make_path(s, g, self.approach_m, cfg, self.area_m) for s, g in zip(self.starts, self.goals)]
 
     def to_dict(self) -> dict[str, Any]:
         return {"area_m": list(self.area_m), "approach_m": self.approach_m, "seed": self.seed, "source": self.source,
@@ -143,17 +145,20 @@ class Scenario:
                         seed=d.get("seed"), source=d.get("source", "file"))
 
 
-def _make_path(start: Pose, goal: Pose, approach_m: float, cfg: Config) -> ReferencePath:
+def _make_path(start: Pose, goal: Pose, approach_m: float, cfg: Config,
+               area_m: tuple[float, float] | None = None, word: int = 0) -> ReferencePath:
+    """The reference path start -> goal: the ``word``-th shortest Dubins path to the point ``approach_m``
+    before the goal, then straight into it."""
     sc = cfg.scenario
     pre_goal = (goal[0] - approach_m * math.cos(goal[2]), goal[1] - approach_m * math.sin(goal[2]), goal[2])
-    pts = dubins.sample(dubins.shortest_path(start, pre_goal, sc.turning_radius_m), 0.01)
+    pts = dubins.sample(dubins.all_paths(start, pre_goal, sc.turning_radius_m)[word], 0.01)
     if approach_m > 0:
         n = max(2, math.ceil(approach_m / 0.01) + 1)
         t = np.linspace(0.0, approach_m, n)[1:]
         straight = np.stack([pre_goal[0] + t * math.cos(goal[2]), pre_goal[1] + t * math.sin(goal[2]),
                              np.full_like(t, pts[-1, 2]), pts[-1, 3] + t], axis=1)
         pts = np.vstack([pts, straight])
-    return ReferencePath(pts, sc.reference_speed_mps, sc.reference_deceleration_mps2)
+    return ReferencePath(pts, sc.reference_speed_mps, sc.reference_deceleration_mps2, area_m)
 
 
 def formation_goals(n: int, cfg: Config) -> list[Pose]:
@@ -297,15 +302,59 @@ def load_scenario(path: str | Path, cfg: Config) -> Scenario:
 
 
 class FleetReferences:
-    """Progress trackers for every vehicle of a scenario; the references every controller uses."""
+    """Progress trackers for every vehicle of a scenario; the references every controller uses.
 
-    def __init__(self, paths: list[ReferencePath], max_speed_mps: float):
-        self.paths = paths
+    With ``replan`` (the controllers', not the metrics'): a vehicle that has stood still at the end of
+    its path but outside the goal tolerance for ``scenario.replan_after_s`` gets a new reference path
+    from where it stands to its goal (the shortest Dubins path, with the final approach, that stays
+    inside the area): resting beside the goal is a local minimum of the tracking cost that forward driving cannot
+    leave otherwise. The new path depends only on the states seen, so every agent derives the same.
+    """
+
+    def __init__(self, paths: list[ReferencePath], max_speed_mps: float, replan: Config | None = None):
+        self.paths = list(paths)
         self.trackers = [ProgressTracker(p, max_speed_mps) for p in paths]
+        self.max_speed_mps = max_speed_mps
+        self.replan = replan
+        self._still_since: list[float | None] = [None] * len(paths)
+        self.replans = 0
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
-        return np.array([tr.update(states[j, :2], t_s) for j, tr in enumerate(self.trackers)])
+        progress = np.array([tr.update(states[j, :2], t_s) for j, tr in enumerate(self.trackers)])
+        if self.replan is not None and states.shape[1] >= 4:
+            for j in range(len(self.trackers)):
+                if self._replan_one(j, states[j], t_s):
+                    progress[j] = self.trackers[j].update(states[j, :2], t_s)
+        return progress
+
+    def _replan_one(self, j: int, state: np.ndarray, t_s: float) -> bool:
+        sc = self.replan.scenario  # type: ignore[union-attr]
+        tr = self.trackers[j]
+        goal = tr.path.points[-1, :3]
+        off = math.hypot(state[0] - goal[0], state[1] - goal[1]) > sc.goal_tolerance_m or \
+            abs(math.remainder(state[2] - goal[2], 2 * math.pi)) > sc.goal_tolerance_rad
+        resting = (tr.s or 0.0) >= tr.path.length_m - 0.05 and abs(state[3]) < 0.01
+        if not (off and resting):
+            self._still_since[j] = None
+            return False
+        if self._still_since[j] is None:
+            self._still_since[j] = t_s
+        if sc.replan_after_s <= 0 or t_s - self._still_since[j] < sc.replan_after_s:
+            return False
+        self._still_since[j] = None
+        area = tr.path.area_m or sc.area_m
+        here = (float(state[0]), float(state[1]), float(state[2]))
+        pre_goal = (goal[0] - sc.approach_m * math.cos(goal[2]), goal[1] - sc.approach_m * math.sin(goal[2]), goal[2])
+        words = len(dubins.all_paths(here, pre_goal, sc.turning_radius_m))
+        inside = (p for p in (_make_path(here, tuple(goal), sc.approach_m, self.replan, area, w) for w in range(words))
+                  if _inside(p.points, area, sc.path_margin_m))
+        path = next(inside, None)  # the shortest that stays inside the area
+        if path is None:
+            return False
+        self.trackers[j] = ProgressTracker(path, self.max_speed_mps)
+        self.replans += 1
+        return True
 
     def trajectory(self, j: int, steps: int, dt_s: float) -> np.ndarray:
         """Reference (steps, 4) [x, y, yaw, v] of vehicle j from its current progress."""
