@@ -36,8 +36,12 @@ constraints at the next step. An agent waits for at most the clusters it conflic
 rounds per step are bounded by how many vehicles are near it, not by N; nothing is flooded through
 the graph.
 
-Expected outcomes are status values: ``ok`` (a new plan), ``hold`` (the cluster kept its committed
-plans: its plan failed the check), ``hold void`` (a vehicle in range, or mine, is farther than
+A vehicle at rest at its goal is *parked*: it keeps standing (status ``at goal``) and is no
+cluster's member, so no cooperative plan pushes it past its goal, which forward driving could not
+undo; the others plan around it.
+
+Expected outcomes are status values: ``ok`` (a new plan), ``at goal``, ``hold`` (the cluster kept its
+committed plans: its plan failed the check), ``hold void`` (a vehicle in range, or mine, is farther than
 ``controller.plan_tolerance_m`` from where its committed plan says: that plan is void), ``deadline``
 (a message it waited for did not come in time; a late commit of the previous step is waited for
 like one of the step) or an abort reason: all keep the committed plan.
@@ -148,6 +152,7 @@ class CommitStep:
     conflicts: dict[int, tuple[int, ...]] = field(default_factory=dict)  # the conflict graph of the known plans
     cluster: tuple[int, ...] = ()  # my cluster; its leader is cluster[0]
     higher: tuple[int, ...] = ()  # leader: vehicles of clusters before mine that conflict with it
+    parked: tuple[int, ...] = ()  # vehicles at rest at their goals: they keep standing, the others plan around them
     inbox: dict[int, PlanMessage] = field(default_factory=dict)  # this step's commits by sender
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
     solver_time_ns: int = 0
@@ -235,6 +240,8 @@ class CommittedAgent:
         t0 = time.perf_counter_ns()
         if self.id not in s.committed or s.void:
             out = self._hold("hold void")
+        elif self.id in s.parked:
+            out = self._decide(s.committed[self.id], "at goal", held=False, depth=0)
         elif s.leader == self.id:
             out = self._lead()
         else:
@@ -265,7 +272,7 @@ class CommittedAgent:
         s = self.s
         if s.missing:
             return s.missing
-        if self.id not in s.committed or s.void:
+        if self.id not in s.committed or s.void or self.id in s.parked:
             return ()
         if s.leader != self.id:
             return () if s.plans_msg is not None else (s.leader,)
@@ -293,12 +300,20 @@ class CommittedAgent:
                 s.committed[q] = shifted_committed(prev[1])
         s.missing, s.void = tuple(missing), tuple(void)
         s.conflicts = conflict_graph(s.committed, conflict_threshold_m(self.cfg))
-        planners = [q for q in s.committed if s.controlled[q]]
+        s.parked = tuple(q for q in s.committed if self._parked(q))
+        planners = [q for q in s.committed if s.controlled[q] and q not in s.parked]
         groups = clusters(s.conflicts, planners, self.cfg.controller.committed_cluster_max)
         leader_of = {q: g[0] for g in groups for q in g}
         s.cluster = next((g for g in groups if self.id in g), (self.id,))
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())
                                  if q not in s.cluster and q in leader_of and leader_of[q] < s.leader}))
+
+    def _parked(self, q: int) -> bool:
+        """At rest within the goal tolerance: a cluster's OCP must not push it on (it cannot back up)."""
+        sc, state = self.cfg.scenario, self.s.states[q]
+        goal = self.refs.trackers[q].path.points[-1, :3]
+        return bool(abs(state[SPEED]) < 0.01 and np.hypot(*(state[:2] - goal[:2])) <= sc.goal_tolerance_m
+                    and abs(np.remainder(state[2] - goal[2] + np.pi, 2 * np.pi) - np.pi) <= sc.goal_tolerance_rad)
 
     def _outside(self) -> dict[int, np.ndarray]:
         """Every plan outside my cluster that its plans must keep away from: the new plans of the clusters
@@ -328,7 +343,7 @@ class CommittedAgent:
         pair_margins = np.array([margin(mine[a], mine[b]) for a, b in ocp.pairs])
         obstacle_margins = np.array([[margin(mine[a], outside[q]) for _, q in near] for a in range(len(members))])
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
-        res = ocp.solve(s.states[members], refs, np.ones(len(members)), hard, mine, hard=len(hard),
+        res = ocp.solve(s.states[members], refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                         obstacle_margins_m=obstacle_margins.reshape(len(members), len(near)))
         s.solver_time_ns += int(res.solve_time_s * 1e9)
@@ -346,6 +361,15 @@ class CommittedAgent:
                                    infeasible=held))
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _weights(self, members: list[int]) -> np.ndarray:
+        """Cost weights of the cluster's vehicles: 1, and ``controller.committed_arrival_weight`` for one
+        whose goal is closer along its path than ``controller.committed_arrival_m``: the cluster's common
+        optimum must not buy the others' progress by pushing an arriving vehicle past its goal, which
+        forward driving cannot undo."""
+        cc = self.cfg.controller
+        left = [self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members]
+        return np.array([cc.committed_arrival_weight if d < cc.committed_arrival_m else 1.0 for d in left])
 
     def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray, outside: dict[int, np.ndarray]) -> bool:
         """The feasibility check: every member's plan ends at rest, keeps within its tube, and keeps the

@@ -87,6 +87,10 @@ class ControllerConfig:
                                  lo=0.01, hi=2.0)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
+    committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",
+                                    lo=0.0)
+    committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
+                                         lo=0.0)
     plan_tolerance_m: float = _f(0.01, "m", "committed: a vehicle farther than this from where its committed plan says is "
                                  "off its plan (its plan is void; the others near it hold theirs)", lo=0.0)
     committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters of at "
