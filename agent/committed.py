@@ -11,9 +11,10 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
 2. Two vehicles *conflict* when their committed plans come closer than ``d_safe + 2 rho`` (rho =
    ``controller.committed_tube_m``): a new plan keeps within rho of its committed plan at every
    sample (the tube), so two vehicles that do not conflict may re-plan at the same time and still
-   keep d_safe. Conflicting vehicles form *clusters* of at most ``controller.committed_cluster_max``
-   (:func:`clusters`: components of the conflict graph, split greedily in id order), the same in
-   every agent. The cluster's *leader* (its smallest id) solves one cooperative OCP for the whole
+   keep d_safe. Conflicting vehicles form *clusters* (:func:`clusters`: a component of the conflict
+   graph with at most ``controller.committed_component_max`` vehicles is one cluster, a larger one is
+   split greedily in id order into clusters of at most ``controller.committed_cluster_max``), the
+   same in every agent. The cluster's *leader* (its smallest id) solves one cooperative OCP for the whole
    cluster (the paper's local cooperative problem, with all weights 1), with every member inside its
    tube and at rest at the end, and the plans of the conflicting vehicles outside the cluster as hard
    constraints: the new plans of the clusters ranked before it (smaller leader id), which it waits
@@ -111,28 +112,46 @@ def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int
     return {j: tuple(v) for j, v in adj.items()}
 
 
-def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int) -> list[tuple[int, ...]]:
-    """Clusters (sorted, in leader order) of the vehicles ``members``: in id order, each vehicle not yet
-    taken starts a cluster and takes its not yet taken conflicting vehicles breadth first, smallest id
-    first, up to ``max_size``. Every agent that knows the same plans derives the same clusters."""
-    eligible, taken = set(members), set()
-    out = []
+def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int,
+             whole_up_to: int | None = None) -> list[tuple[int, ...]]:
+    """Clusters (sorted, in leader order) of the vehicles ``members``: a connected component of the
+    conflict graph with at most ``whole_up_to`` vehicles (default ``max_size``) is one cluster; a larger
+    one is split: in id order, each vehicle not yet taken starts a cluster and takes its not yet taken
+    conflicting vehicles breadth first, smallest id first, up to ``max_size``. Every agent that knows
+    the same plans derives the same clusters."""
+    eligible = set(members)
+    whole = max(max_size, whole_up_to or max_size)
+    out: list[tuple[int, ...]] = []
+    seen: set[int] = set()
     for v in sorted(eligible):
-        if v in taken:
+        if v in seen:
             continue
-        group, frontier = [v], [v]
-        taken.add(v)
-        while frontier and len(group) < max_size:
-            nxt = []
-            for u in frontier:
-                for q in sorted(adj.get(u, ())):
-                    if q in eligible and q not in taken and len(group) < max_size:
-                        group.append(q)
-                        taken.add(q)
-                        nxt.append(q)
-            frontier = nxt
-        out.append(tuple(sorted(group)))
-    return out
+        component = _grow({v}, [v], adj, eligible, len(eligible))
+        seen |= component
+        if len(component) <= whole:
+            out.append(tuple(sorted(component)))
+            continue
+        taken: set[int] = set()
+        for u in sorted(component):
+            if u not in taken:
+                group = _grow({u}, [u], adj, component - taken, max_size)
+                taken |= group
+                out.append(tuple(sorted(group)))
+    return sorted(out)
+
+
+def _grow(group: set[int], frontier: list[int], adj: dict[int, tuple[int, ...]], allowed: set[int],
+          limit: int) -> set[int]:
+    """Breadth first from ``frontier`` over ``allowed`` vehicles, smallest id first, up to ``limit``."""
+    while frontier and len(group) < limit:
+        nxt = []
+        for u in frontier:
+            for q in sorted(adj.get(u, ())):
+                if q in allowed and q not in group and len(group) < limit:
+                    group.add(q)
+                    nxt.append(q)
+        frontier = nxt
+    return group
 
 
 @dataclass
@@ -302,7 +321,8 @@ class CommittedAgent:
         s.conflicts = conflict_graph(s.committed, conflict_threshold_m(self.cfg))
         s.parked = tuple(q for q in s.committed if self._parked(q))
         planners = [q for q in s.committed if s.controlled[q] and q not in s.parked]
-        groups = clusters(s.conflicts, planners, self.cfg.controller.committed_cluster_max)
+        cc = self.cfg.controller
+        groups = clusters(s.conflicts, planners, cc.committed_cluster_max, cc.committed_component_max)
         leader_of = {q: g[0] for g in groups for q in g}
         s.cluster = next((g for g in groups if self.id in g), (self.id,))
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())

@@ -97,7 +97,8 @@ class SolverBank:
         """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now."""
         bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)
         if cfg.controller.variant == "committed":
-            bank.prebuild(min(n_vehicles, cfg.controller.committed_cluster_max), tube=True)
+            bank.prebuild(min(n_vehicles, max(cfg.controller.committed_cluster_max, cfg.controller.committed_component_max)),
+                          tube=True)
         else:
             bank.prebuild(min(n_vehicles, cfg.coupling.max_degree + 1))
         return bank

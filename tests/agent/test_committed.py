@@ -63,6 +63,24 @@ def test_clusters_partition_the_planners_into_connected_groups_the_same_in_every
     assert clusters(shuffled_adj, shuffled, size) == groups  # order of the data does not matter
 
 
+@settings(max_examples=200, deadline=None)
+@given(graphs(), st.integers(1, 4), st.integers(1, 12))
+def test_a_component_up_to_the_whole_size_is_one_cluster_and_a_larger_one_is_split(adj, size, whole):
+    groups = clusters(adj, list(adj), size, whole)
+    assert sorted(v for g in groups for v in g) == sorted(adj)
+    for g in groups:
+        component, todo = {g[0]}, [g[0]]
+        while todo:  # the whole conflict component of the cluster's leader
+            for q in adj[todo.pop()]:
+                if q not in component:
+                    component.add(q)
+                    todo.append(q)
+        if len(component) <= max(size, whole):
+            assert set(g) == component
+        else:
+            assert len(g) <= size and set(g) <= component
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.floats(0.0, 2.0), st.floats(-np.pi, np.pi))
 def test_two_standing_vehicles_conflict_exactly_when_closer_than_the_threshold(d, angle):
