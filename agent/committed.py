@@ -199,7 +199,9 @@ class CommittedAgent:
         self.hearing_m, self.sending_m = interaction_radii_m(cfg)
         self.result: StepResult | None = None
         self.s: CommitStep | None = None
-        self._plans: dict[int, tuple[int, np.ndarray]] = {}  # vehicle -> (step, plan it applied), me included
+        # vehicle -> {step: the plan it applied}, me included; a commit of the next step can come before
+        # this step's state list (its sender got the state list first), so plans are kept by step
+        self._plans: dict[int, dict[int, np.ndarray]] = {}
         self._early: dict[int, list[PlanMessage]] = {}
 
     # -- the Controller interface -----------------------------------------------------------
@@ -226,8 +228,10 @@ class CommittedAgent:
     def receive(self, msg: PlanMessage) -> None:
         """Keep a commit or the leader's plans (any order); messages of later steps wait for their step."""
         s = self.s
-        if msg.sender == self.id or msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER) or (s is not None and msg.step < s.step):
+        if msg.sender == self.id or msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER):
             return
+        if s is not None and (msg.step < s.step - 1 or (msg.step < s.step and msg.phase != PHASE_COMMIT)):
+            return  # too old (a commit of the previous step is still the committed plan of this one)
         if s is None or msg.step > s.step:
             self._early.setdefault(msg.step, []).append(msg)
         if msg.phase == PHASE_CLUSTER:
@@ -237,9 +241,7 @@ class CommittedAgent:
             return
         if len(msg.plans) != 1:
             return
-        known = self._plans.get(msg.sender)
-        if known is None or known[0] <= msg.step:
-            self._plans[msg.sender] = (msg.step, np.asarray(msg.plans[0], dtype=float))
+        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float))
         if s is None:
             return
         if msg.step == s.step:
@@ -287,6 +289,13 @@ class CommittedAgent:
         return Status(s.step, False, "commit", 0, 0, s.in_range, self._waiting_for())
 
     # -- internals --------------------------------------------------------------------------
+    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray) -> None:
+        """Keep a vehicle's plan of a step; plans older than the previous step are dropped."""
+        mine = self._plans.setdefault(vehicle, {})
+        mine[step] = plan
+        for old in [k for k in mine if k < step - 1]:
+            del mine[old]
+
     def _waiting_for(self) -> tuple[int, ...]:
         s = self.s
         if s.missing:
@@ -307,16 +316,16 @@ class CommittedAgent:
         tol = self.cfg.controller.plan_tolerance_m
         s.committed, missing, void = {}, [], []
         for q in (self.id, *s.in_range):
-            prev = self._plans.get(q)
+            prev = self._plans.get(q, {}).get(s.step - 1)
             if s.step == 0 or not s.controlled[q]:
                 # nobody has planned yet (or the vehicle stops by itself): braking, derived by all alike
                 s.committed[q] = braking_plan(s.states[q], self.model, self.n_p, self.dt_s)
-            elif prev is None or prev[0] != s.step - 1:
+            elif prev is None:
                 missing.append(q)
-            elif np.hypot(*(prev[1][1, :2] - s.states[q, :2])) > tol:
+            elif np.hypot(*(prev[1, :2] - s.states[q, :2])) > tol:
                 void.append(q)  # the vehicle is not where its plan says: that plan is void
             else:
-                s.committed[q] = shifted_committed(prev[1])
+                s.committed[q] = shifted_committed(prev)
         s.missing, s.void = tuple(missing), tuple(void)
         s.conflicts = conflict_graph(s.committed, conflict_threshold_m(self.cfg))
         s.parked = tuple(q for q in s.committed if self._parked(q))
@@ -433,7 +442,7 @@ class CommittedAgent:
     def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,
                 deadline_missed: bool = False) -> list[PlanMessage]:
         s = self.s
-        self._plans[self.id] = (s.step, plan)
+        self._keep_plan(self.id, s.step, plan)
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
                                sync_rounds=depth + 1, outer_iterations=max(s.solves, 1),

@@ -166,7 +166,8 @@ class AgentShell:
             return
         self.core.receive(msg)
         status = self.core.status()
-        if not status.decided and msg.step == status.step:
+        # a late message of the previous step can be what the step waits for (committed variant)
+        if not status.decided and msg.step in (status.step, status.step - 1):
             self._publish(self.core.advance(time.time_ns()))
             self._maybe_finish()
 

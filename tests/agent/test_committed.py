@@ -194,3 +194,62 @@ def test_a_cluster_whose_plan_fails_the_check_holds_its_committed_plans(monkeypa
     summary = core.metrics.summary(2)
     assert held and set(held) == {"hold"}
     assert summary["collisions"] == 0 and summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+
+
+def _two_agents(cfg):
+    from agent.protocol import SolverBank
+
+    sc = family_scenario("corridor", 2, 1, cfg)
+    bank = SolverBank.for_fleet(cfg, 2)
+    return sc, [CommittedAgent(i, sc.paths(cfg), cfg, bank) for i in range(2)]
+
+
+def test_a_late_commit_of_the_previous_step_is_waited_for_and_used_and_an_early_one_kept_apart():
+    """Out of order, as on a delayed network: agent 1 gets state list 1 before agent 0's commit of step 0,
+    and agent 0's step-1 messages before that commit too. It must wait, then decide as in order."""
+    from common.codec import decode, encode
+    from common.messages import PlanMessage
+
+    def relay(msgs):
+        return [decode(encode(m), PlanMessage) for m in msgs]
+
+    decided = {}
+    for order in ("in order", "late"):
+        sc, (a0, a1) = _two_agents(CFG)
+        core = LabCore(CFG, sc, "scdmpc")
+        for a in (a0, a1):
+            core.agent_up(a.node)
+        s0 = core.begin_step(0)
+        m0, m1 = relay(a0.begin_step(s0)), relay(a1.begin_step(s0))
+        for m in m1:
+            a0.receive(m)
+        for a in (a0, a1):
+            core.apply_command(a.result.command, s0.sim_time_ns)
+            core.add_metrics(a.node, a.result.metrics)
+        core.finish_step(core.advance_plant(), step_compute_ms=0.0)
+        s1 = core.begin_step(1)
+        if order == "in order":
+            for m in m0:
+                a1.receive(m)
+        out0 = relay(a0.begin_step(s1))
+        if order == "late":
+            for m in out0:  # the next step's messages first ...
+                a1.receive(m)
+            out1 = relay(a1.begin_step(s1))
+            assert a1.result is None and 0 in a1.status().waiting_for  # ... it waits for the commit of step 0
+            for m in m0:
+                a1.receive(m)
+            out1 += relay(a1.advance())
+        else:
+            out1 = relay(a1.begin_step(s1))
+            for m in out0:
+                a1.receive(m)
+            out1 += relay(a1.advance())
+        for m in out1:
+            a0.receive(m)
+        a0.advance()
+        assert a0.result is not None and a1.result is not None, order
+        decided[order] = (a0.result.plans[0], a1.result.plans[1], a1.result.metrics.status)
+    assert decided["late"][2] == decided["in order"][2] == "ok"
+    for k in (0, 1):
+        assert np.array_equal(decided["late"][k], decided["in order"][k])
