@@ -48,14 +48,18 @@ class InProcessBus:
         self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
-    def _deliver(self, queue: list[tuple[int, bytes]]) -> None:
-        for _stamp, raw in queue:
+    def _deliver(self, queue: list[tuple[int, bytes]]) -> dict[int, int]:
+        """Deliver every queued message to its recipients; returns controller -> latest arrival stamp."""
+        arrival: dict[int, int] = {}
+        for stamp, raw in queue:
             msg = codec.decode(raw, PlanMessage)
             self.messages += 1
             for dst in msg.vehicle_ids.tolist():
                 k = self.by_vehicle.get(dst)
                 if dst != msg.sender and k is not None:
                     self.controllers[k].receive(msg)
+                    arrival[k] = max(arrival.get(k, 0), stamp)
+        return arrival
 
     def run_step(self, states_msg: VehicleStates) -> tuple[list[StepResult], list[float]]:
         """Run one protocol step to completion; returns results and per-controller virtual times [ms]."""
@@ -72,15 +76,7 @@ class InProcessBus:
                 waiting = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
                 raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {waiting}")
             batch, queue = queue, []
-            arrival: dict[int, int] = {}
-            for stamp, raw in batch:
-                msg = codec.decode(raw, PlanMessage)
-                self.messages += 1
-                for dst in msg.vehicle_ids.tolist():
-                    k = self.by_vehicle.get(dst)
-                    if dst != msg.sender and k is not None:
-                        self.controllers[k].receive(msg)
-                        arrival[k] = max(arrival.get(k, 0), stamp)
+            arrival = self._deliver(batch)
             for k in sorted(arrival):
                 c = self.controllers[k]
                 if c.result is not None:
