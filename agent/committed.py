@@ -56,13 +56,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.controller import Status, StepResult, plan_command
-from agent.protocol import SolverBank, braking_plan
+from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
 from common.geometry import min_distance_between_samples
 from common.messages import PHASE_CLUSTER, PHASE_COMMIT, AgentMetrics, PlanMessage, VehicleStates
-from common.model import SPEED, STEER, VehicleModel
-from common.nodes import Node
-from common.scenario import FleetReferences, ReferencePath
+from common.model import SPEED, STEER
+from common.scenario import ReferencePath
 
 TUBE_SLACK_M = 1e-3  # a verified plan keeps within rho + this of its committed plan
 SAFETY_SLACK_M = 1e-4  # ... and within this of the safety distance at the samples (the solver's tolerance)
@@ -184,20 +183,12 @@ class CommitStep:
         return self.cluster[0]
 
 
-class CommittedAgent:
+class CommittedAgent(SingleVehicleAgent):
     """Agent ``agent_id`` of the committed-plan variant (implements :class:`agent.controller.Controller`)."""
 
     def __init__(self, agent_id: int, paths: list[ReferencePath], cfg: Config, solvers: SolverBank | None = None):
-        self.id = agent_id
-        self.node = Node.agent(agent_id)
-        self.vehicles = (agent_id,)
-        self.cfg = cfg
-        self.model = VehicleModel(cfg.vehicle)
-        self.solvers = solvers or SolverBank(self.model, cfg)
-        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps, replan=cfg)
-        self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
+        super().__init__(agent_id, paths, cfg, solvers, replan=True)
         self.hearing_m, self.sending_m = interaction_radii_m(cfg)
-        self.result: StepResult | None = None
         self.s: CommitStep | None = None
         # vehicle -> {step: the plan it applied}, me included; a commit of the next step can come before
         # this step's state list (its sender got the state list first), so plans are kept by step

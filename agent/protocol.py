@@ -145,6 +145,23 @@ def braking_plan(state: np.ndarray, model: VehicleModel, steps: int, dt_s: float
     return model.rollout(state, inputs, dt_s)
 
 
+class SingleVehicleAgent:
+    """What every single-vehicle SCDMPC agent has (both variants): identity, model, solvers, references,
+    horizon, and no result yet; ``replan``: its references re-plan a vehicle resting beside its goal."""
+
+    def __init__(self, agent_id: int, paths: list[ReferencePath], cfg: Config, solvers: SolverBank | None,
+                 replan: bool):
+        self.id = agent_id
+        self.node = Node.agent(agent_id)
+        self.vehicles = (agent_id,)
+        self.cfg = cfg
+        self.model = VehicleModel(cfg.vehicle)
+        self.solvers = solvers or SolverBank(self.model, cfg)
+        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps, replan=cfg if replan else None)
+        self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
+        self.result: StepResult | None = None
+
+
 @dataclass
 class _Phase:
     """Bookkeeping of one phase (sync or decision) of one outer iteration."""
@@ -192,21 +209,12 @@ class StepState:
     inbox: dict[tuple[int, int], dict[tuple[int, int], PlanMessage]] = field(default_factory=dict)  # (outer, phase) ->
 
 
-class ScdmpcAgent:
+class ScdmpcAgent(SingleVehicleAgent):
     """Agent ``agent_id`` of the SCDMPC protocol (implements :class:`agent.controller.Controller`)."""
 
     def __init__(self, agent_id: int, paths: list[ReferencePath], cfg: Config, solvers: SolverBank | None = None):
-        self.id = agent_id
-        self.node = Node.agent(agent_id)
-        self.vehicles = (agent_id,)
-        self.cfg = cfg
-        self.model = VehicleModel(cfg.vehicle)
-        self.solvers = solvers or SolverBank(self.model, cfg)
-        self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
-        self.n_p = cfg.controller.horizon_steps
-        self.dt_s = cfg.controller.dt_s
+        super().__init__(agent_id, paths, cfg, solvers, replan=False)
         self._prev_copies: dict[int, np.ndarray] = {}
-        self.result: StepResult | None = None
         self.s: StepState | None = None  # the current step
         self._early: dict[int, list[PlanMessage]] = {}  # messages of steps not begun yet
         self._aborts: set[int] = set()  # steps for which a neighbour sent an abort notice
