@@ -374,11 +374,7 @@ class CommittedAgent(SingleVehicleAgent):
         if held:
             plans = mine
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
-        out = []
-        if len(members) > 1:
-            out.append(PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
-                                   vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True,
-                                   infeasible=held))
+        out = [self._cluster_message(members, plans, held, depth)] if len(members) > 1 else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
 
@@ -421,14 +417,18 @@ class CommittedAgent(SingleVehicleAgent):
             plan = braking_plan(s.states[self.id], self.model, self.n_p, self.dt_s)
         out = []
         if s.leader == self.id and len(s.cluster) > 1:
-            held = np.array([s.committed.get(j, braking_plan(s.states[j], self.model, self.n_p, self.dt_s))
-                             for j in s.cluster])
-            out.append(PlanMessage(sender=self.id, step=s.step, outer=0, round=0, phase=PHASE_CLUSTER,
-                                   vehicle_ids=np.array(s.cluster, dtype=np.int64), plans=held, final=True,
-                                   infeasible=True))
+            held = np.array([s.committed[j] if j in s.committed else
+                             braking_plan(s.states[j], self.model, self.n_p, self.dt_s) for j in s.cluster])
+            out.append(self._cluster_message(list(s.cluster), held, held=True, depth=0))
         out += self._decide(plan, status, held=True, deadline_missed=deadline_missed, depth=0)
         self._stamp_time()
         return out
+
+    def _cluster_message(self, members: list[int], plans: np.ndarray, held: bool, depth: int) -> PlanMessage:
+        """The leader's plans (M, T+1, 5) for its members; ``held``: they are the committed plans."""
+        return PlanMessage(sender=self.id, step=self.s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
+                           vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True,
+                           infeasible=held)
 
     def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,
                 deadline_missed: bool = False) -> list[PlanMessage]:

@@ -101,11 +101,13 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config,
 
 
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
-             solve_log: dict[int, list[float]] | None = None) -> SimOutcome:
+             solve_log: dict[int, list[float]] | None = None,
+             inspect: Callable[[int, list[Controller]], None] | None = None) -> SimOutcome:
     """Closed-loop run of ``controller`` ("scdmpc" or "cmpc") on ``scenario``; see module docstring.
 
     progress(done_steps, total_steps) is called after every step; solve_log, if given, collects
-    every OCP solve time [s] by number of vehicles in the OCP.
+    every OCP solve time [s] by number of vehicles in the OCP; inspect(step, controllers), if given,
+    sees every controller once its step is decided (tests check invariants on their results).
     """
     if controller not in ("scdmpc", "cmpc"):
         raise ValueError(f"unknown controller {controller!r}")
@@ -121,6 +123,8 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
             for cmd in r.commands:
                 core.apply_command(cmd, states_msg.sim_time_ns)
             core.add_metrics(c.node, r.metrics)
+        if inspect:
+            inspect(step, bus.controllers)
         done = core.finish_step(core.advance_plant(), step_compute_ms=max(clocks))
         trajectory.append(core.plant.states.copy())
         if progress:

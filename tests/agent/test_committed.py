@@ -21,7 +21,7 @@ from common.geometry import min_distance_between_samples
 from common.model import SPEED, VehicleModel
 from common.nodes import Node
 from common.scenario import Scenario
-from deploy.inprocess import InProcessBus, build_controllers
+from deploy.inprocess import simulate
 from lab_sim.core import LabCore
 
 CFG = build_config({}, [])
@@ -113,23 +113,10 @@ def test_the_variant_selects_the_controller():
     assert isinstance(make_controller("scdmpc", Node.agent(0), paths, paper), ScdmpcAgent)
 
 
-def _closed_loop(scenario: Scenario, cfg, steps: int, check) -> LabCore:
-    """Run the committed variant step by step; ``check(step, controllers)`` after every step."""
-    core = LabCore(cfg, scenario, "scdmpc")
-    bus = InProcessBus(build_controllers("scdmpc", scenario, cfg))
-    for c in bus.controllers:
-        core.agent_up(c.node)
-    for step in range(steps):
-        states = core.begin_step(step)
-        results, clocks = bus.run_step(states)
-        for c, r in zip(bus.controllers, results):
-            for cmd in r.commands:
-                core.apply_command(cmd, states.sim_time_ns)
-            core.add_metrics(c.node, r.metrics)
-        check(step, bus.controllers)
-        if core.finish_step(core.advance_plant(), step_compute_ms=max(clocks)).over:
-            break
-    return core
+def _closed_loop(scenario: Scenario, steps: int, check) -> dict:
+    """Run the committed variant for ``steps`` steps; ``check(step, controllers)`` after every step."""
+    cfg = build_config({}, [f"sim.duration_s={steps * CFG.controller.dt_s}"])
+    return simulate(scenario, cfg, "scdmpc", inspect=check).summary
 
 
 @pytest.mark.parametrize("family, n", [("swap", 4), ("crossing", 4)])
@@ -146,8 +133,7 @@ def test_the_applied_plans_keep_the_safety_distance_pairwise_at_every_step(famil
                 worst.append(min_distance_between_samples(plans[a][:, :2], plans[b][:, :2]))
                 assert worst[-1] >= d_safe - 5e-3 - 1e-9, (step, a, b, worst[-1])
 
-    core = _closed_loop(family_scenario(family, n, 1, CFG), CFG, 150, check)
-    summary = core.metrics.summary(1)
+    summary = _closed_loop(family_scenario(family, n, 1, CFG), 150, check)
     assert summary["reached_formation"] and summary["deadlocks"] == 0 and summary["collisions"] == 0
     assert min(worst) < d_safe + 0.05  # the check was not vacuous: the plans came close
 
@@ -161,8 +147,7 @@ def test_the_symmetric_head_on_pair_is_resolved_every_step():
         statuses.update(c.result.metrics.status for c in controllers)
         assert all(c.result.metrics.outer_iterations <= 1 for c in controllers)
 
-    core = _closed_loop(family_scenario("corridor", 2, 1, CFG), CFG, 150, check)
-    summary = core.metrics.summary(1)
+    summary = _closed_loop(family_scenario("corridor", 2, 1, CFG), 150, check)
     assert summary["reached_formation"] and summary["deadlocks"] == 0
     assert summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
     assert statuses == {"ok"}
@@ -190,8 +175,7 @@ def test_a_cluster_whose_plan_fails_the_check_holds_its_committed_plans(monkeypa
     def check(step, controllers):
         held.extend(c.result.metrics.status for c in controllers if c.result.metrics.fallback)
 
-    core = _closed_loop(family_scenario("crossing", 4, 2, CFG), CFG, 60, check)
-    summary = core.metrics.summary(2)
+    summary = _closed_loop(family_scenario("crossing", 4, 2, CFG), 60, check)
     assert held and set(held) == {"hold"}
     assert summary["collisions"] == 0 and summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
 
