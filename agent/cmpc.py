@@ -33,6 +33,7 @@ class CentralController:
         self.model = VehicleModel(cfg.vehicle)
         self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
         self.ocp = MultiVehicleOcp(self.model, cfg.controller, self.n, None, 0)
+        self.solver_effort = 0.0  # the solver work (OcpResult.work) of every solve so far (the modelled time)
         if solve_log is not None:
             self.ocp.solve_times_s = solve_log.setdefault(self.n, [])
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
@@ -70,6 +71,7 @@ class CentralController:
         warm = None if self._prev is None else np.array(  # None: the OCP's default guess, along the references
             [shifted_warm_start(self.model, states[j], self._prev[j], self.dt_s) for j in range(self.n)])
         res = self.ocp.solve(states, refs, np.ones(self.n), None, warm)
+        self.solver_effort += res.work
         feasible = res.success or self._plans_safe(res.states)
         if feasible:
             plans = res.states

@@ -56,6 +56,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.controller import Status, StepResult, plan_command
+from agent.ocp import FAR_AWAY_M
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
 from common.geometry import min_distance_between_samples
@@ -164,6 +165,7 @@ class CommitStep:
     controlled: np.ndarray  # (N,) bool: an agent controls the vehicle
     in_range: tuple[int, ...]  # vehicles within the hearing radius (whose commits I listen to)
     recipients: tuple[int, ...]  # vehicles within the sending radius (who get my commit)
+    command_steps: dict[int, int] = field(default_factory=dict)  # vehicle -> step of the command it follows (lab)
     committed: dict[int, np.ndarray] = field(default_factory=dict)  # vehicle -> committed plan (me, known ones in range)
     missing: tuple[int, ...] = ()  # vehicles in range whose previous commit has not arrived (yet)
     void: tuple[int, ...] = ()  # vehicles (me included) that are not where their committed plan says
@@ -173,6 +175,8 @@ class CommitStep:
     parked: tuple[int, ...] = ()  # vehicles at rest at their goals: they keep standing, the others plan around them
     inbox: dict[int, PlanMessage] = field(default_factory=dict)  # this step's commits by sender
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
+    turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
+    mover: int | None = None  # taking turns: the one vehicle of my component that re-plans in this step
     solver_time_ns: int = 0
     solver_failures: int = 0
     solves: int = 0
@@ -193,6 +197,7 @@ class CommittedAgent(SingleVehicleAgent):
         # vehicle -> {step: the plan it applied}, me included; a commit of the next step can come before
         # this step's state list (its sender got the state list first), so plans are kept by step
         self._plans: dict[int, dict[int, np.ndarray]] = {}
+        self._turns: dict[int, dict[int, int]] = {}  # vehicle -> {step: the turns_until its commit reported}
         self._early: dict[int, list[PlanMessage]] = {}
 
     # -- the Controller interface -----------------------------------------------------------
@@ -208,7 +213,8 @@ class CommittedAgent(SingleVehicleAgent):
         self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,
                             states=states, controlled=states_msg.controlled_mask(),
                             in_range=self._within(states, self.hearing_m),
-                            recipients=self._within(states, self.sending_m))
+                            recipients=self._within(states, self.sending_m),
+                            command_steps=self._command_steps(states_msg))
         self._classify()
         for msg in self._early.pop(self.s.step, []):
             self.receive(msg)
@@ -221,8 +227,8 @@ class CommittedAgent(SingleVehicleAgent):
         s = self.s
         if msg.sender == self.id or msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER):
             return
-        if s is not None and (msg.step < s.step - 1 or (msg.step < s.step and msg.phase != PHASE_COMMIT)):
-            return  # too old (a commit of the previous step is still the committed plan of this one)
+        if s is not None and (msg.step < s.step - self.n_p or (msg.step < s.step and msg.phase != PHASE_COMMIT)):
+            return  # too old (an earlier step's commit can still be the plan a vehicle follows)
         if s is None or msg.step > s.step:
             self._early.setdefault(msg.step, []).append(msg)
         if msg.phase == PHASE_CLUSTER:
@@ -232,13 +238,13 @@ class CommittedAgent(SingleVehicleAgent):
             return
         if len(msg.plans) != 1:
             return
-        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float))
+        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float), msg.turns_until)
         if s is None:
             return
         if msg.step == s.step:
             s.inbox[msg.sender] = msg
-        elif msg.step == s.step - 1 and msg.sender in s.missing and self.result is None:
-            self._classify()  # a late commit of the previous step: now I know that plan
+        elif msg.sender in s.missing and self.result is None:
+            self._classify()  # a late commit of an earlier step: now I may know the plan it follows
 
     def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
         """Plan (leader) or take the leader's plans (member) as soon as what is needed is there."""
@@ -254,6 +260,8 @@ class CommittedAgent(SingleVehicleAgent):
             out = self._hold("hold void")
         elif self.id in s.parked:
             out = self._decide(s.committed[self.id], "at goal", held=False, depth=0)
+        elif s.mover is not None and s.mover != self.id:
+            out = self._decide(s.committed[self.id], "turn", held=False, depth=0)
         elif s.leader == self.id:
             out = self._lead()
         else:
@@ -280,12 +288,24 @@ class CommittedAgent(SingleVehicleAgent):
         return Status(s.step, False, "commit", 0, 0, s.in_range, self._waiting_for())
 
     # -- internals --------------------------------------------------------------------------
-    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray) -> None:
-        """Keep a vehicle's plan of a step; plans older than the previous step are dropped."""
-        mine = self._plans.setdefault(vehicle, {})
-        mine[step] = plan
-        for old in [k for k in mine if k < step - 1]:
-            del mine[old]
+    def _command_steps(self, states_msg: VehicleStates) -> dict[int, int]:
+        """Vehicle -> the step of the command it follows (at most the previous step), where the lab says."""
+        out = {}
+        for q in range(len(states_msg.states)):
+            c = states_msg.command_step(q)
+            if c is not None:
+                out[q] = min(c, states_msg.step - 1)
+        return out
+
+    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray, turns_until: int) -> None:
+        """Keep a vehicle's plan of a step (and the turns_until its commit reported); plans older than one
+        horizon are dropped (the plan of a command still followed can be that old, if the later ones did
+        not reach the vehicle)."""
+        plans, turns = self._plans.setdefault(vehicle, {}), self._turns.setdefault(vehicle, {})
+        plans[step], turns[step] = plan, turns_until
+        for old in [k for k in plans if k < step - self.n_p]:
+            del plans[old]
+            turns.pop(old, None)
 
     def _waiting_for(self) -> tuple[int, ...]:
         s = self.s
@@ -307,16 +327,23 @@ class CommittedAgent(SingleVehicleAgent):
         tol = self.cfg.controller.plan_tolerance_m
         s.committed, missing, void = {}, [], []
         for q in (self.id, *s.in_range):
-            prev = self._plans.get(q, {}).get(s.step - 1)
-            if s.step == 0 or not s.controlled[q]:
-                # nobody has planned yet (or the vehicle stops by itself): braking, derived by all alike
+            c = s.command_steps.get(q, s.step - 1)
+            if s.step == 0 or not s.controlled[q] or c < 0:
+                # nobody has planned yet, the vehicle stops by itself, or no command reached it: it brakes
+                # (derived by all alike)
                 s.committed[q] = braking_plan(s.states[q], self.model, self.n_p, self.dt_s)
-            elif prev is None:
+                continue
+            prev = self._plans.get(q, {}).get(c)
+            if prev is None:
                 missing.append(q)
-            elif np.hypot(*(prev[1, :2] - s.states[q, :2])) > tol:
+                continue
+            plan = prev
+            for _ in range(s.step - c):  # the plan of the command it follows, shifted to now
+                plan = shifted_committed(plan)
+            if np.hypot(*(plan[0, :2] - s.states[q, :2])) > tol:
                 void.append(q)  # the vehicle is not where its plan says: that plan is void
             else:
-                s.committed[q] = shifted_committed(prev)
+                s.committed[q] = plan
         s.missing, s.void = tuple(missing), tuple(void)
         s.conflicts = conflict_graph(s.committed, conflict_threshold_m(self.cfg))
         s.parked = tuple(q for q in s.committed if self._parked(q))
@@ -327,6 +354,14 @@ class CommittedAgent(SingleVehicleAgent):
         s.cluster = next((g for g in groups if self.id in g), (self.id,))
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())
                                  if q not in s.cluster and q in leader_of and leader_of[q] < s.leader}))
+        # taking turns: after a deadline miss in it, a conflict component plans one vehicle per step (in
+        # id order, by step), alone against everyone's committed plans; nobody waits for anybody
+        component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
+            if self.id in planners else []
+        s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, -1) for q in component), default=-1)
+        if s.turns_until >= s.step and len(component) > 1:
+            s.mover = component[s.step % len(component)]
+            s.cluster, s.higher = (self.id,), ()
 
     def _parked(self, q: int) -> bool:
         """At rest within the goal tolerance: a cluster's OCP must not push it on (it cannot back up)."""
@@ -335,42 +370,67 @@ class CommittedAgent(SingleVehicleAgent):
         return bool(abs(state[SPEED]) < 0.01 and np.hypot(*(state[:2] - goal[:2])) <= sc.goal_tolerance_m
                     and abs(np.remainder(state[2] - goal[2] + np.pi, 2 * np.pi) - np.pi) <= sc.goal_tolerance_rad)
 
-    def _outside(self) -> dict[int, np.ndarray]:
-        """Every plan outside my cluster that its plans must keep away from: the new plans of the clusters
-        before mine that conflict with it, the committed plans of everyone else."""
+    def _constraints(self) -> list[tuple[int, np.ndarray]]:
+        """(vehicle, plan) pairs that my cluster's new plans must keep away from, each for every member but
+        the vehicle itself: the committed plans of everyone outside my cluster, the new plans of the
+        conflicting vehicles of clusters before mine (which it waits for) and, over the first
+        ``controller.committed_robust_steps`` periods only, the committed plans of my members and of those
+        vehicles. A vehicle can end up on its committed plan instead of its new one (its cluster's message
+        or its command did not arrive in time); the step after, everyone knows (the state list says which
+        command each vehicle follows) and re-plans from there, but the periods up to then are fixed: the
+        short window keeps them safe whichever of its two plans each vehicle is on. A plan cut to the window
+        ends there (``len(plan) < T + 1``)."""
         s = self.s
-        plans = {q: c for q, c in s.committed.items() if q not in s.cluster}
-        plans.update({q: np.asarray(s.inbox[q].plans[0], dtype=float) for q in s.higher})
-        return plans
+        k = self.cfg.controller.committed_robust_steps + 1
+        out = [(q, c) for q, c in s.committed.items() if q not in s.cluster]
+        out += [(q, np.asarray(s.inbox[q].plans[0], dtype=float)) for q in s.higher]
+        out += [(q, s.committed[q][:k]) for q in (*s.cluster, *s.higher) if k > 1]
+        return out
 
     def _lead(self) -> list[PlanMessage]:
         """Solve the cluster's OCP, check it, send the members their plans and commit mine."""
         s, cc = self.s, self.cfg.controller
         members = list(s.cluster)
-        outside = self._outside()
+        others = self._constraints()
         mine = np.array([s.committed[j] for j in members])  # (M, T+1, 5)
-        near = sorted(((min(min_distance_between_samples(c[:, :2], p[:, :2]) for c in mine), q)
-                       for q, p in outside.items() if any(q in s.conflicts.get(j, ()) for j in members)))
-        near = near[:cc.committed_slots]
-        hard = np.array([outside[q][1:, :2] for _, q in near]).reshape(-1, self.n_p, 2)
+
+        def relevant(q: int) -> bool:  # the plan can come near a member's new plan
+            return any(q in s.conflicts.get(j, ()) for j in members)
+
+        # the nearest constraining plans are the OCP's hard obstacles; the check covers all of them
+        near = sorted((min(min_distance_between_samples(mine[a, :len(p), :2], p[:, :2])
+                           for a, j in enumerate(members) if j != q), e)
+                      for e, (q, p) in enumerate(others) if relevant(q))[:cc.committed_slots]
+        slots = [others[e] for _, e in near]
+        hard = np.full((len(slots), self.n_p, 2), FAR_AWAY_M)  # a plan cut to a window: far away after it
+        for o, (_, p) in enumerate(slots):
+            hard[o, :len(p) - 1] = p[1:, :2]
+
         # each pair's margin: the full safety margin, or what the committed plans leave of it (so that the
         # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible)
-        def margin(a: np.ndarray, b: np.ndarray) -> float:
-            gap = np.hypot(*(a[1:, :2] - b[1:, :2]).T).min() - cc.safety_distance_m - SAFETY_SLACK_M
+        def margin(a: np.ndarray, b: np.ndarray) -> float:  # over the samples the OCP constrains (2 on)
+            k = min(len(a), len(b))
+            if k <= 2:
+                return 0.0
+            gap = np.hypot(*(a[2:k, :2] - b[2:k, :2]).T).min() - cc.safety_distance_m - SAFETY_SLACK_M
             return float(np.clip(gap, 0.0, cc.safety_margin_m))
 
         ocp = self.solvers.get(len(members), len(hard), tube=True)
         pair_margins = np.array([margin(mine[a], mine[b]) for a, b in ocp.pairs])
-        obstacle_margins = np.array([[margin(mine[a], outside[q]) for _, q in near] for a in range(len(members))])
+        # a vehicle does not avoid its own committed plan: that slot's distance is 0 for it
+        obstacle_margins = np.array([[-cc.safety_distance_m if q == j else margin(mine[a], p) for q, p in slots]
+                                     for a, j in enumerate(members)])
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         res = ocp.solve(s.states[members], refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
-                        obstacle_margins_m=obstacle_margins.reshape(len(members), len(near)))
+                        obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
+                        first_inputs=mine[:, 1, SPEED:STEER + 1])
         s.solver_time_ns += int(res.solve_time_s * 1e9)
         s.solves += 1
         s.solver_failures += not res.success
+        self.solver_effort += res.work
         plans = self.model.rollout_many(s.states[members], res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
-        held = not self._verify(members, mine, plans, outside)
+        held = not self._verify(members, mine, plans, others)
         if held:
             plans = mine
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
@@ -387,27 +447,35 @@ class CommittedAgent(SingleVehicleAgent):
         left = [self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members]
         return np.array([cc.committed_arrival_weight if d < cc.committed_arrival_m else 1.0 for d in left])
 
-    def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray, outside: dict[int, np.ndarray]) -> bool:
-        """The feasibility check: every member's plan ends at rest, keeps within its tube, and keeps the
-        safety distance (or, to a vehicle already closer, does not come closer) to every other member's
-        plan and to every plan outside the cluster."""
+    def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray,
+                others: list[tuple[int, np.ndarray]]) -> bool:
+        """The feasibility check: every member's plan starts with its committed plan's first period, ends
+        at rest, keeps within its tube, and keeps the safety distance (or, to a vehicle already closer,
+        does not come closer) to every other member's new plan and to every plan of :meth:`_constraints`
+        (over its length)."""
         cc = self.cfg.controller
         if not np.all(np.isfinite(plans)) or np.abs(plans[:, -1, SPEED]).max() > 1e-9:
+            return False
+        if np.abs(plans[:, 1, SPEED:STEER + 1] - mine[:, 1, SPEED:STEER + 1]).max() > 1e-9:
             return False
         if np.hypot(*(plans[:, 1:, :2] - mine[:, 1:, :2]).transpose(2, 0, 1)).max() > cc.committed_tube_m + TUBE_SLACK_M:
             return False
 
-        def keeps(new_a: np.ndarray, new_b: np.ndarray, old_a: np.ndarray, old_b: np.ndarray) -> bool:
-            before = np.hypot(*(old_a[:, :2] - old_b[:, :2]).T).min()
-            sampled = np.hypot(*(new_a[:, :2] - new_b[:, :2]).T).min()
-            between = min_distance_between_samples(new_a[:, :2], new_b[:, :2])
-            required = min(cc.safety_distance_m, before)
-            return sampled >= required - SAFETY_SLACK_M and between >= required - BETWEEN_SLACK_M
+        def keeps(new_a: np.ndarray, other: np.ndarray) -> bool:
+            # the first period is the committed plan's (checked when it was committed): from sample 2 on, and
+            # between the samples from 1 on; a plan cut to a window: over the window only
+            k = min(len(new_a), len(other))
+            if k <= 2:
+                return True
+            a, b = new_a[:k, :2], other[:k, :2]
+            sampled = np.hypot(*(a[2:] - b[2:]).T).min()
+            between = min_distance_between_samples(a[1:], b[1:])
+            return sampled >= cc.safety_distance_m - SAFETY_SLACK_M and between >= cc.safety_distance_m - BETWEEN_SLACK_M
 
         m = len(members)
-        if not all(keeps(plans[a], plans[b], mine[a], mine[b]) for a in range(m) for b in range(a + 1, m)):
+        if not all(keeps(plans[a], plans[b]) for a in range(m) for b in range(a + 1, m)):
             return False
-        return all(keeps(plans[a], other, mine[a], other) for a in range(m) for other in outside.values())
+        return all(keeps(plans[a], p) for a, j in enumerate(members) for q, p in others if q != j)
 
     def _hold(self, status: str, deadline_missed: bool = False) -> list[PlanMessage]:
         """Keep my committed plan (brake if it is void); a leader tells its members to keep theirs."""
@@ -433,7 +501,10 @@ class CommittedAgent(SingleVehicleAgent):
     def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,
                 deadline_missed: bool = False) -> list[PlanMessage]:
         s = self.s
-        self._keep_plan(self.id, s.step, plan)
+        turns = s.turns_until
+        if deadline_missed and not s.missing:  # a cluster that could not agree in time takes turns for a while
+            turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
+        self._keep_plan(self.id, s.step, plan, turns)
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
                                sync_rounds=depth + 1, outer_iterations=max(s.solves, 1),
@@ -442,7 +513,7 @@ class CommittedAgent(SingleVehicleAgent):
         self.result = StepResult(commands=(command,), metrics=metrics, plans={self.id: plan}, copies={self.id: plan})
         ids = np.array(sorted((self.id, *s.recipients)), dtype=np.int64)
         return [PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
-                            plans=plan[None].copy(), final=True, infeasible=held)]
+                            plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns)]
 
     def _stamp_time(self) -> None:
         if self.result is not None and self.s is not None:

@@ -10,7 +10,10 @@ A controller is a pure message-in/message-out object (no transport, clock or fil
 * :meth:`Controller.abort_step` gives the step up (a neighbour is gone, a newer state list came);
 * :attr:`Controller.result` is the :class:`StepResult` once the step is decided: one command per
   controlled vehicle, and the metrics;
-* :meth:`Controller.status` is a snapshot for shells (diagnostics, subscriptions).
+* :meth:`Controller.status` is a snapshot for shells (diagnostics, subscriptions);
+* :attr:`Controller.solver_effort` sums the solver work so far (iterations x decision variables,
+  weighted by solver): the in-process simulation's modelled computation time is drawn from it, so
+  that it is the same on every machine.
 
 :class:`agent.protocol.ScdmpcAgent` (one vehicle, SCDMPC) and :class:`agent.cmpc.CentralController`
 (every vehicle, CMPC: decided within ``begin_step``, never sends a protocol message) implement it;
@@ -54,6 +57,14 @@ def plan_command(sender: Node, step: int, vehicle: int, start_time_ns: int, dt_s
                    dt_ns=int(round(dt_s * 1e9)), inputs=plan[1:, SPEED:STEER + 1].copy(), plan=plan.copy(), fallback=fallback)
 
 
+def answer_deadline_ns(period_ns: int, deadline_fraction: float, sent_ns: int, recv_ns: int) -> int:
+    """When the answer to a state list sent at ``sent_ns`` and received at ``recv_ns`` must leave: the
+    fraction of the period after the send, less the delay the state list took (the command goes back on
+    the same link, assumed as slow), so that it still reaches the vehicle in its period."""
+    sent = sent_ns if sent_ns <= recv_ns else recv_ns
+    return sent + int(period_ns * deadline_fraction) - (recv_ns - sent)
+
+
 @dataclass(frozen=True)
 class Status:
     """A snapshot of a controller for its shell."""
@@ -71,6 +82,7 @@ class Controller(Protocol):
     node: Node
     vehicles: tuple[int, ...]  # the vehicles it commands
     result: StepResult | None
+    solver_effort: float  # the solver work (OcpResult.work) of every solve so far (the modelled time)
 
     def begin_step(self, states: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]: ...
 

@@ -39,6 +39,11 @@ from common.config import ControllerConfig
 from common.model import INPUT_DIM, SPEED, STATE_DIM, STEER, YAW, VehicleModel
 
 FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked
+# the cost of one solver iteration per decision variable, relative to ipopt's (the modelled computation time
+# of the in-process simulation, sim.compute_per_work_us): measured here on closed-loop problems (formation
+# 4-12, crossing and swap 8, both controllers), ipopt 5.2 us and fatrop 1.8 us per variable and iteration,
+# median relative error of the proportional fit 14 % (ipopt) and 4 % (fatrop)
+SOLVER_WORK_WEIGHT = {"ipopt": 1.0, "fatrop": 0.35}
 
 
 def align_reference_yaw(references: np.ndarray, yaw0: np.ndarray) -> np.ndarray:
@@ -64,7 +69,8 @@ class OcpResult:
     """Solution of one OCP solve.
 
     states: (M, N_p + 1, 5) predicted states, inputs in force included (u_k = states[:, k+1, 3:5]).
-    success: the solver reported convergence. status: the solver's return status text.
+    success: the solver reported convergence. status: the solver's return status text. work: iterations
+    x decision variables x the solver's :data:`SOLVER_WORK_WEIGHT` (what the modelled computation time counts).
     """
 
     states: np.ndarray
@@ -73,6 +79,7 @@ class OcpResult:
     iterations: int
     solve_time_s: float
     cost: float
+    work: float = 0.0
 
 
 class MultiVehicleOcp:
@@ -156,17 +163,20 @@ class MultiVehicleOcp:
                     du = us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)] - z[STATE_DIM * j + SPEED:STATE_DIM * j + STEER + 1]
                     add_g(du[0], -rate[0], rate[0], False)
                     add_g(du[1], -rate[1], rate[1], False)
-            if k >= 1:
+            # a tube OCP's first period is the committed plan's (``first_inputs``), already safe: its
+            # distances are constrained from sample 2 on
+            if k >= (2 if self.tube else 1):
                 for e, (a, b) in enumerate(self.pairs):
                     dx = z[STATE_DIM * a] - z[STATE_DIM * b]
                     dy = z[STATE_DIM * a + 1] - z[STATE_DIM * b + 1]
                     add_g(dx * dx + dy * dy - (pair_d2[e] if self.tube else d2), 0.0, ca.inf, False)
+            if k >= 1:
                 if self.tube:
                     for j in range(m):
                         c = p_tube[2 * ((k - 1) * m + j):2 * ((k - 1) * m + j) + 2]
                         add_g(rho2[0] - (z[STATE_DIM * j] - c[0]) ** 2 - (z[STATE_DIM * j + 1] - c[1]) ** 2, 0.0, ca.inf,
                               False)
-                if k < n_p:
+                if k < n_p and k >= (2 if self.tube else 1):
                     for j in (range(m) if self.tube else range(min(m, 1))):
                         for o in range(k_obs):
                             ob = obs(k, o)
@@ -177,6 +187,8 @@ class MultiVehicleOcp:
         def midpoint_constraints(k: int, z_next: ca.SX) -> None:
             """Tube OCP: the safety distance also halfway between samples k and k+1 (the straight line
             between them), written with the stage's own dynamics so that it stays a stage-k constraint."""
+            if k == 0:
+                return  # the first period is fixed (``first_inputs``)
             mid = [(zs[k][STATE_DIM * j:STATE_DIM * j + 2] + z_next[STATE_DIM * j:STATE_DIM * j + 2]) / 2 for j in range(m)]
             for e, (a, b) in enumerate(self.pairs):
                 d = mid[a] - mid[b]
@@ -270,12 +282,32 @@ class MultiVehicleOcp:
         centres = np.asarray(centres, dtype=float).reshape(self.m, self.np_, 2)
         return [np.transpose(centres, (1, 0, 2)).ravel(), [float(radius) ** 2]]
 
+    def _bounds(self, z0: np.ndarray, hard: int, stop_at_end: bool,
+                first_inputs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """This solve's variable bounds: the initial state, hard obstacles, standstill at the end, the first inputs."""
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        m, n_p = self.m, self.np_
+        lbw[self._z_index[0]] = z0  # the initial state is fixed through its bounds
+        ubw[self._z_index[0]] = z0
+        if hard:
+            ubw[self._s_index[:, :min(hard, self.k_obs)]] = 0.0
+        if stop_at_end:
+            lbw[self._z_index[n_p, :, SPEED]] = 0.0
+            ubw[self._z_index[n_p, :, SPEED]] = 0.0
+        if self.tube and first_inputs is None:
+            raise ValueError("a tube OCP needs first_inputs: its first period is the committed plan's")
+        if first_inputs is not None:
+            fixed = np.asarray(first_inputs, dtype=float).reshape(m, INPUT_DIM)
+            lbw[self._u_index[0]] = fixed
+            ubw[self._u_index[0]] = fixed
+        return lbw, ubw
+
     # -- solving ----------------------------------------------------------------------------
     def solve(self, z0: np.ndarray, references: np.ndarray, weights: np.ndarray,
               obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None,
               margin_m: float | None = None, hard: int = 0, tube: tuple[np.ndarray, float] | None = None,
               stop_at_end: bool = False, pair_margins_m: np.ndarray | None = None,
-              obstacle_margins_m: np.ndarray | None = None) -> OcpResult:
+              obstacle_margins_m: np.ndarray | None = None, first_inputs: np.ndarray | None = None) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
@@ -288,7 +320,8 @@ class MultiVehicleOcp:
         k = 1..N_p, radius [m]): every vehicle keeps within the radius of its centre at every k (a tube
         OCP only, which also makes every vehicle avoid the obstacles; none given: no tube); stop_at_end: every vehicle stands still at k = N_p;
         pair_margins_m (pairs,), obstacle_margins_m (M, K): a tube OCP's margin per vehicle pair and per
-        (vehicle, obstacle slot), default margin_m.
+        (vehicle, obstacle slot), default margin_m; first_inputs (M, 2): the inputs of the first period are
+        fixed to these (the committed variant: the period already under way follows the committed plan).
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -308,14 +341,7 @@ class MultiVehicleOcp:
         x0[self._z_index] = np.transpose(warm_states, (1, 0, 2))
         x0[self._z_index[0]] = z0
         x0[self._u_index] = np.transpose(warm_states[:, 1:, SPEED:STEER + 1], (1, 0, 2))
-        lbw, ubw = self._lbw.copy(), self._ubw.copy()
-        lbw[self._z_index[0]] = z0  # the initial state is fixed through its bounds
-        ubw[self._z_index[0]] = z0
-        if hard:
-            ubw[self._s_index[:, :min(hard, self.k_obs)]] = 0.0
-        if stop_at_end:
-            lbw[self._z_index[n_p, :, SPEED]] = 0.0
-            ubw[self._z_index[n_p, :, SPEED]] = 0.0
+        lbw, ubw = self._bounds(z0, hard, stop_at_end, first_inputs)
         x0 = np.clip(x0, lbw, ubw)
         t0 = time.perf_counter()
         sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
@@ -328,4 +354,5 @@ class MultiVehicleOcp:
         states[:, 0, :] = z0
         return OcpResult(states=states, success=bool(stats.get("success", False)),
                          status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
-                         solve_time_s=dt, cost=float(sol["f"]))
+                         solve_time_s=dt, cost=float(sol["f"]),
+                         work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])

@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.controller import Controller
+from agent.controller import Controller, answer_deadline_ns
 from agent.factory import make_controller
 from common import codec
 from common.errors import CodecError, ConfigError
@@ -133,10 +133,8 @@ class AgentShell:
 
     def _deadline(self, step: int, recv_ns: int, sent_ns: int | None) -> int:
         if self.cfg.lab.clock == "realtime" and (step > 0 or not self.cfg.lab.untimed_first_step):
-            # the deadline counts from when the lab sent the state list, less the WiFi delay it took, so
-            # that the command (same link back, assumed as slow) still reaches the vehicle in its period
-            sent = sent_ns if sent_ns is not None and sent_ns <= recv_ns else recv_ns
-            return sent + int(self.period_ns * self.cfg.controller.deadline_fraction) - (recv_ns - sent)
+            return answer_deadline_ns(self.period_ns, self.cfg.controller.deadline_fraction,
+                                      recv_ns if sent_ns is None else sent_ns, recv_ns)
         return recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)  # the lab waits, but a lost message must not stall us
 
     def _subscribe(self, neighbours: set[int]) -> None:

@@ -160,6 +160,7 @@ class SingleVehicleAgent:
         self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps, replan=cfg if replan else None)
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
         self.result: StepResult | None = None
+        self.solver_effort = 0.0  # the solver work (OcpResult.work) of every solve so far (the modelled time)
 
 
 @dataclass
@@ -369,6 +370,7 @@ class ScdmpcAgent(SingleVehicleAgent):
         margin = self.cfg.controller.safety_margin_m * (1 + s.outer)
         res = ocp.solve(z0, refs, w, s.obstacles, warm, margin_m=margin)
         s.solver_time_ns += int(res.solve_time_s * 1e9)
+        self.solver_effort += res.work
         if not res.success:
             s.solver_failures += 1
         s.copies = {j: res.states[order[j]] for j in s.nodes}

@@ -90,6 +90,11 @@ def _check(value: Any, hint: Any, where: str) -> Any:
 
 
 _HINTS = {name: typing.get_type_hints(cls) for name, cls in MESSAGE_TYPES.items()}
+# fields a message must carry: those without a default (a field added later with a default may be
+# missing, so logs written before it was added still decode)
+_REQUIRED = {name: {f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+             for name, cls in MESSAGE_TYPES.items()}
 
 
 def decode(payload: bytes, expected: type | None = None) -> Any:
@@ -109,6 +114,6 @@ def decode(payload: bytes, expected: type | None = None) -> Any:
     if expected is not None and cls is not expected:
         raise CodecError(f"expected a {expected.__name__}, got a {name}")
     hints = _HINTS[name]
-    if not isinstance(fields, dict) or set(fields) != set(hints):
+    if not isinstance(fields, dict) or not _REQUIRED[name] <= set(fields) <= set(hints):
         raise CodecError(f"{name}: fields do not match the schema")
     return cls(**{k: _check(v, hints[k], f"{name}.{k}") for k, v in fields.items()})

@@ -85,6 +85,13 @@ class ControllerConfig:
     committed_tube_m: float = _f(0.2, "m", "committed: a new plan keeps within this of the vehicle's committed plan at every "
                                  "sample (vehicles whose committed plans stay 2x this plus d_safe apart re-plan in parallel)",
                                  lo=0.01, hi=2.0)
+    committed_robust_steps: int = _f(2, "1", "committed: over this many first periods a new plan also keeps the safety "
+                                     "distance to the committed plans of its cluster and of the clusters before it (any "
+                                     "vehicle may stay on its committed plan when a message or command comes late)",
+                                     lo=0, hi=50)
+    committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss in a cluster, its conflict component "
+                                    "takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
+                                    lo=0, hi=100_000)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
     committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",
@@ -148,6 +155,16 @@ class SimConfig:
     stop_deceleration_mps2: float = _f(3.0, "m/s^2", "braking of a vehicle whose agent is gone (emergency stop)", lo=0.01,
                                        hi=50.0)
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
+    timing: str = _f("auto", "-", "in-process runs: ideal (no network, each controller's computation measured), modelled "
+                     "(the [network] delays, jitter and loss and a modelled computation time, on the simulated time "
+                     "line: the same decisions on every machine) or auto (modelled if [network] has any delay, jitter "
+                     "or loss)", choices=("auto", "ideal", "modelled"))
+    compute_base_ms: float = _f(3.0, "ms", "modelled timing: computation time of each activation of a controller (a "
+                                "message or state list handled) besides its solves (profiles: 3.4 ms of Python per "
+                                "4-vehicle agent step)", lo=0.0, hi=10_000.0)
+    compute_per_work_us: float = _f(5.2, "us", "modelled timing: computation time per solver iteration and decision "
+                                    "variable (ipopt; fatrop counts 0.35 of it), measured on this project's OCPs",
+                                    lo=0.0, hi=10_000.0)
 
 
 MAX_LINK_DELAY_MS = 10_000.0  # a link delay or jitter beyond 10 s is an input error, not an experiment

@@ -24,12 +24,18 @@ def _all_controlled() -> np.ndarray:
     return np.zeros(0, dtype=np.uint8)
 
 
+def _no_command_steps() -> np.ndarray:
+    return np.zeros(0, dtype=np.int64)
+
+
 @dataclass(frozen=True)
 class VehicleStates:
     """Step trigger and state list from the lab: states (N, 5) [x, y, yaw, speed, steering] by vehicle id.
 
     controlled: (N,) uint8, 1 where an agent controls the vehicle (0: its agent is gone, the vehicle
-    stops by itself); empty means all are controlled.
+    stops by itself); empty means all are controlled. command_steps: (N,) int64, the step of the
+    command each vehicle follows from now on (-1: none yet); empty means not known (logs written
+    before the field existed).
     """
 
     sender: str
@@ -37,6 +43,7 @@ class VehicleStates:
     sim_time_ns: int
     states: np.ndarray
     controlled: np.ndarray = field(default_factory=_all_controlled)
+    command_steps: np.ndarray = field(default_factory=_no_command_steps)
     round: int = 0
     schema: int = SCHEMA_VERSION
 
@@ -45,6 +52,10 @@ class VehicleStates:
         if len(self.controlled) != n:
             return np.ones(n, dtype=bool)
         return np.asarray(self.controlled, dtype=bool)
+
+    def command_step(self, vehicle: int) -> int | None:
+        """The step of the command vehicle ``vehicle`` follows (-1: none), or None if not known."""
+        return int(self.command_steps[vehicle]) if len(self.command_steps) == len(self.states) else None
 
 
 @dataclass(frozen=True)
@@ -56,7 +67,9 @@ class PlanMessage:
     in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT or PHASE_COMMIT; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
-    infeasibility flags the sender has seen.
+    infeasibility flags the sender has seen (committed variant: the plan is a kept committed one).
+    turns_until: committed variant, in a commit: the sender's conflict component takes turns instead of
+    planning together up to this step (-1: it does not).
     """
 
     sender: int
@@ -69,6 +82,7 @@ class PlanMessage:
     final: bool = False
     consistent: bool = False
     infeasible: bool = False
+    turns_until: int = -1
     schema: int = SCHEMA_VERSION
 
 

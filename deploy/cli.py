@@ -44,13 +44,31 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="config TOML file (see `scdmpc config`)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override one config setting, repeatable, e.g. --set controller.horizon_steps=12")
+    p.add_argument("--wifi-delay", type=float, default=None, metavar="MS", help="mean one-way WiFi delay [ms]")
+    p.add_argument("--wifi-jitter", type=float, default=None, metavar="MS", help="WiFi delay standard deviation [ms]")
+    p.add_argument("--eth-delay", type=float, default=None, metavar="MS", help="mean one-way Ethernet delay [ms]")
+    p.add_argument("--eth-jitter", type=float, default=None, metavar="MS", help="Ethernet delay standard deviation [ms]")
+    p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability of every WiFi and Ethernet link")
     p.add_argument("--out", type=Path, required=True, help="output directory (created; summary.json goes here)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def network_overrides(args: argparse.Namespace) -> list[str]:
+    """The config overrides of the network options (in-process: they make sim.timing = auto modelled)."""
+    out = []
+    for flag, key in (("wifi_delay", "network.wifi.delay_ms"), ("wifi_jitter", "network.wifi.jitter_ms"),
+                      ("eth_delay", "network.eth.delay_ms"), ("eth_jitter", "network.eth.jitter_ms")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            out.append(f"{key}={value}")
+    if getattr(args, "loss", None) is not None:
+        out += [f"network.wifi.loss={args.loss}", f"network.eth.loss={args.loss}"]
+    return out
+
+
 def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
     """Validate everything a run needs before anything is written; raise ConfigError."""
-    overrides = list(args.overrides)
+    overrides = [*network_overrides(args), *args.overrides]
     if args.duration is not None:
         overrides.append(f"sim.duration_s={args.duration}")
     cfg = load_config(args.config, overrides)
@@ -123,9 +141,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from deploy.fleet.launch import network_overrides, run_fleet
+    from deploy.fleet.launch import launch_overrides, run_fleet
 
-    args.overrides = [*network_overrides(args), *args.overrides]
+    args.overrides = [*launch_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
     summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills)
     if not args.quiet:

@@ -1,25 +1,40 @@
-"""In-process simulation: the controllers and the lab core in one process, with an ideal network.
+"""In-process simulation: the controllers and the lab core in one process.
 
 The same :class:`~lab_sim.core.LabCore` as the lab process keeps the steps (state lists, commands
 to the plant, metrics, step records, formation check); the same controllers
 (:func:`agent.factory.make_controller`) decide them. Agents exchange the real message objects,
-encoded and decoded by the codec, through an in-memory bus, round by round; a message goes to
-every agent of its sender's sub-graph (its ``vehicle_ids``), as on the lab's fabric. Each
-controller's computation is timed on its own, and a virtual clock per controller (its own compute
-time, plus waiting for the messages it needed) gives the time each would have taken on its own
-compute node with an ideal network: a step's computation time is the slowest controller's.
-Controller decisions are deterministic for a given seed; only the measured times vary.
+encoded and decoded by the codec; a message goes to every agent of its sender's sub-graph (its
+``vehicle_ids``), as on the lab's fabric. Two timings (``sim.timing``):
+
+* ``ideal`` (:class:`InProcessBus`): no network; round by round until every controller has
+  decided. Each controller's computation is timed on its own, and a virtual clock per controller
+  (its own compute time, plus waiting for the messages it needed) gives the time each would have
+  taken on its own compute node: a step's computation time is the slowest controller's. Decisions
+  are deterministic for a given seed; only the measured times vary.
+* ``modelled`` (:class:`TimedBus`): every message on the simulated time line. The state lists,
+  the agents' messages and the commands go through the lab core's :class:`~lab_sim.core.Relay`
+  (the ``[network]`` delays, jitter and loss, seeded as in the lab); each controller is one compute
+  node that handles one event at a time, and each activation costs a modelled time
+  (``sim.compute_base_ms`` plus ``sim.compute_per_work_us`` per solver iteration and decision
+  variable, see :data:`agent.ocp.SOLVER_WORK_WEIGHT`), so its answers leave later; the agents' deadlines (``controller.deadline_fraction``
+  of the period, less the state list's delay) fall on the same line, and a command reaches the
+  plant when it arrives (at the next 50 Hz sub-step; one that arrives after its first period is
+  refused, as in the lab). Nothing depends on the machine's speed: the same seed gives the same
+  run everywhere, for any N and any delay.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller, StepResult
+from agent.controller import Controller, StepResult, answer_deadline_ns
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
@@ -29,7 +44,8 @@ from common.messages import PlanMessage, VehicleStates
 from common.metrics import RunMetrics
 from common.nodes import CENTRAL, Node
 from common.scenario import Scenario
-from lab_sim.core import LabCore
+from lab_sim.core import Delivery, FinishedStep, LabCore, Relay
+from lab_sim.network import NetworkModel
 
 
 @dataclass
@@ -90,6 +106,109 @@ class InProcessBus:
         return [c.result for c in self.controllers], [t * 1e-6 for t in clock]  # type: ignore[misc]
 
 
+class TimedBus:
+    """The lab's links and every controller's computation on the simulated time line (``sim.timing = "modelled"``)."""
+
+    def __init__(self, controllers: list[Controller], core: LabCore, cfg: Config):
+        self.controllers, self.core, self.cfg = controllers, core, cfg
+        self.relay = Relay(NetworkModel(cfg.network))
+        self.index = {c.node: k for k, c in enumerate(controllers)}
+        self.events: list[tuple[int, int, str, int, Any]] = []  # (due [ns], order, kind, controller, item)
+        self._order = itertools.count()
+        n = len(controllers)
+        self.free_at = [0] * n  # when each compute node is done with what it has started
+        self.effort = [c.solver_effort for c in controllers]
+        self.compute_ns = [0] * n  # modelled computation in the controller's current step
+        self.solver_ns = [0] * n
+        self.answered = [True] * n  # its current step's commands have left
+        self.step_compute_ms: dict[int, float] = {}
+        self.messages = 0
+
+    def _push(self, due_ns: int, kind: str, k: int, item: Any) -> None:
+        heapq.heappush(self.events, (due_ns, next(self._order), kind, k, item))
+
+    def start_step(self, states_msg: VehicleStates) -> None:
+        """The lab sends the step's state list (over each controller's WiFi link)."""
+        payload = codec.encode(states_msg)
+        for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns):
+            if isinstance(d, Delivery):
+                self._push(d.due_ns, "state", self.index[d.dst], d)
+
+    def run_until(self, t_ns: int) -> None:
+        """Handle every event due at or before ``t_ns``, in time order."""
+        while self.events and self.events[0][0] <= t_ns:
+            due, _, kind, k, item = heapq.heappop(self.events)
+            if kind == "command":
+                self.relay.delivered(item, due)
+                self.core.apply_command(item.command, due)
+            else:
+                self._activate(k, due, kind, item)
+
+    def _activate(self, k: int, due: int, kind: str, item: Any) -> None:
+        c = self.controllers[k]
+        start = max(due, self.free_at[k])
+        status = c.status()
+        out: list[PlanMessage] = []
+        if kind == "state":
+            self.relay.delivered(item, due)
+            msg = codec.decode(item.payload, VehicleStates)
+            if msg.step <= status.step:
+                return  # overtaken by a newer state list (jitter)
+            if not status.decided and status.step >= 0:
+                out += c.abort_step("superseded")
+                self._emit(k, out, start)
+                out = []
+            self.compute_ns[k] = self.solver_ns[k] = 0
+            self.answered[k] = False
+            deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)
+            out += c.begin_step(msg, deadline)
+            self._push(deadline, "tick", k, msg.step)
+        elif kind == "plan":
+            self.relay.delivered(item, due)
+            c.receive(codec.decode(item.payload, PlanMessage))
+            if status.decided:
+                return  # kept for later steps; nothing to do now
+            out += c.advance(start)
+        else:  # the deadline of step ``item``
+            if status.decided or status.step != item:
+                return
+            out += c.advance(start)
+        self._emit(k, out, start)
+
+    def _emit(self, k: int, out: list[PlanMessage], start: int) -> None:
+        """Charge the activation's modelled time; its messages and (once decided) commands leave after it."""
+        c, sim = self.controllers[k], self.cfg.sim
+        effort, self.effort[k] = c.solver_effort - self.effort[k], c.solver_effort
+        solver_ns = int(round(sim.compute_per_work_us * effort * 1e3))
+        cost = int(round(sim.compute_base_ms * 1e6)) + solver_ns
+        self.compute_ns[k] += cost
+        self.solver_ns[k] += solver_ns
+        done = self.free_at[k] = start + cost
+        n = len(self.core.plant.states)
+        for m in out:
+            self.messages += 1
+            payload = codec.encode(m)
+            for d in self.relay.fabric(m.sender, m.vehicle_ids.tolist(), n, payload, done, done):
+                if isinstance(d, Delivery):
+                    target = self.index.get(d.dst)
+                    if target is None:
+                        self.relay.unmatched(d)
+                    else:
+                        self._push(d.due_ns, "plan", target, d)
+        if c.result is None or self.answered[k]:
+            return
+        self.answered[k] = True
+        r = c.result
+        r.metrics = replace(r.metrics, computation_time_ns=self.compute_ns[k], solver_time_ns=self.solver_ns[k])
+        step = r.metrics.step
+        self.step_compute_ms[step] = max(self.step_compute_ms.get(step, 0.0), self.compute_ns[k] * 1e-6)
+        self.core.add_metrics(c.node, r.metrics)
+        for cmd in r.commands:
+            d = self.relay.command(cmd, codec.encode(cmd), done, done)
+            if isinstance(d, Delivery):
+                self._push(d.due_ns, "command", -1, d)
+
+
 def build_controllers(kind: str, scenario: Scenario, cfg: Config,
                       solve_log: dict[int, list[float]] | None = None) -> list[Controller]:
     """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank."""
@@ -100,6 +219,15 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config,
     return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
 
 
+def timing_of(cfg: Config) -> str:
+    """The in-process timing in force: ``sim.timing``, with ``auto`` resolved (modelled if the network is not ideal)."""
+    if cfg.sim.timing != "auto":
+        return cfg.sim.timing
+    net = cfg.network
+    links = [net.wifi, net.eth, *net.links.values()]
+    return "modelled" if any(x.delay_ms or x.jitter_ms or x.loss for x in links) else "ideal"
+
+
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
              solve_log: dict[int, list[float]] | None = None,
              inspect: Callable[[int, list[Controller]], None] | None = None) -> SimOutcome:
@@ -107,29 +235,58 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
 
     progress(done_steps, total_steps) is called after every step; solve_log, if given, collects
     every OCP solve time [s] by number of vehicles in the OCP; inspect(step, controllers), if given,
-    sees every controller once its step is decided (tests check invariants on their results).
+    sees every controller at the end of each step (tests check invariants on their results).
     """
     if controller not in ("scdmpc", "cmpc"):
         raise ValueError(f"unknown controller {controller!r}")
     core = LabCore(cfg, scenario, controller)
-    bus = InProcessBus(build_controllers(controller, scenario, cfg, solve_log))
-    for c in bus.controllers:
+    controllers = build_controllers(controller, scenario, cfg, solve_log)
+    for c in controllers:
         core.agent_up(c.node)
+    timing = timing_of(cfg)
+    step_of = _ideal_step if timing == "ideal" else _modelled_step
+    bus: InProcessBus | TimedBus = InProcessBus(controllers) if timing == "ideal" else TimedBus(controllers, core, cfg)
     trajectory = [core.plant.states.copy()]
     for step in range(core.n_steps):
-        states_msg = core.begin_step(step)
-        results, clocks = bus.run_step(states_msg)
-        for c, r in zip(bus.controllers, results):
-            for cmd in r.commands:
-                core.apply_command(cmd, states_msg.sim_time_ns)
-            core.add_metrics(c.node, r.metrics)
-        if inspect:
-            inspect(step, bus.controllers)
-        done = core.finish_step(core.advance_plant(), step_compute_ms=max(clocks))
+        done = step_of(bus, core, step, inspect)  # type: ignore[arg-type]
         trajectory.append(core.plant.states.copy())
         if progress:
             progress(step + 1, core.n_steps)
         if done.over:
             break
-    return SimOutcome(summary=core.metrics.summary(scenario.seed), metrics=core.metrics, trajectory=np.array(trajectory),
-                      messages=bus.messages)
+    summary = core.metrics.summary(scenario.seed)
+    if isinstance(bus, TimedBus):
+        summary["network"] = bus.relay.stats.summary()
+    return SimOutcome(summary=summary, metrics=core.metrics, trajectory=np.array(trajectory), messages=bus.messages)
+
+
+def _ideal_step(bus: InProcessBus, core: LabCore, step: int,
+                inspect: Callable[[int, list[Controller]], None] | None) -> FinishedStep:
+    """One step with no network: every controller decides, then the plant runs the period."""
+    states_msg = core.begin_step(step)
+    results, clocks = bus.run_step(states_msg)
+    for c, r in zip(bus.controllers, results):
+        for cmd in r.commands:
+            core.apply_command(cmd, states_msg.sim_time_ns)
+        core.add_metrics(c.node, r.metrics)
+    if inspect:
+        inspect(step, bus.controllers)
+    return core.finish_step(core.advance_plant(), step_compute_ms=max(clocks))
+
+
+def _modelled_step(bus: TimedBus, core: LabCore, step: int,
+                   inspect: Callable[[int, list[Controller]], None] | None) -> FinishedStep:
+    """One period on the simulated time line: events and the plant's sub-steps interleaved."""
+    states_msg = core.begin_step(step)
+    bus.start_step(states_msg)
+    t0, substeps = states_msg.sim_time_ns, core.cfg.sim.plant_substeps
+    sub_ns = core.dt_ns // substeps
+    substates: list[np.ndarray] = []
+    for k in range(substeps):
+        bus.run_until(t0 + k * sub_ns)  # what has arrived by the sub-step's start
+        substates += core.advance_plant(1, k)
+    bus.run_until(t0 + core.dt_ns)  # a command due at the period's end still counts for it
+    if inspect:
+        inspect(step, bus.controllers)
+    return core.finish_step(substates, deadline_missed=bool(core.missing(step)),
+                            step_compute_ms=bus.step_compute_ms.pop(step, 0.0))

@@ -199,7 +199,7 @@ class LabCore:
         controlled = np.array([0 if any(j in self.vehicles_of(a) for a in self.lost) else 1 for j in range(self.n)],
                               dtype=np.uint8)
         return VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self._step_states,
-                             controlled=controlled)
+                             controlled=controlled, command_steps=self.plant.following(step * self.dt_ns))
 
     def state_targets(self) -> list[Node]:
         """Who gets the state list: every controller not lost."""

@@ -1,7 +1,9 @@
 """The plant: every vehicle of the lab, integrated in fine sub-steps, following its latest command.
 
 A vehicle follows the input sequence of its latest valid :class:`Command` (input k holds from
-``start_time_ns + k dt_ns``), as the CPM Lab vehicle follows a timed trajectory. When no valid
+``start_time_ns + k dt_ns``), as the CPM Lab vehicle follows a timed trajectory. A command that
+arrives after its first period (``start_time_ns + dt_ns``) is late and refused: the vehicle goes
+on with the command it follows, so it is always on one whole plan, never on a mix of two. When no valid
 command has arrived for ``command_timeout_s`` (or the sequence ran out), it brakes to a stop at the
 acceleration limit with the steering held. :meth:`Plant.emergency_stop` (the lab's reaction to a
 dead agent) drops the vehicle's command and brakes it at ``stop_deceleration_mps2`` at once.
@@ -49,9 +51,20 @@ class Plant:
         old = self.commands[j]
         if old is not None and command.step < old.step:
             return False  # late command of an older step: the newer one stays
+        if now_ns > command.start_time_ns + command.dt_ns:
+            return False  # after its first period: the vehicle stays on the plan it follows
         self.commands[j] = command
         self.received_ns[j] = now_ns
         return True
+
+    def following(self, t_ns: int) -> np.ndarray:
+        """(N,) int64: the step of the command each vehicle follows at t_ns (-1: none, it brakes by itself)."""
+        out = np.full(self.n, -1, dtype=np.int64)
+        for j, cmd in enumerate(self.commands):
+            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns \
+                    and 0 <= (t_ns - cmd.start_time_ns) // cmd.dt_ns < len(cmd.inputs):
+                out[j] = cmd.step
+        return out
 
     def _inputs(self, t_ns: int) -> np.ndarray:
         u = np.empty((self.n, 2))

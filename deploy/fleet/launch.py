@@ -245,15 +245,9 @@ class Fleet:
                 for name, (role, ident) in self.roles.items()]
 
 
-def network_overrides(args: argparse.Namespace) -> list[str]:
+def launch_overrides(args: argparse.Namespace) -> list[str]:
+    """The config overrides of the launch-only options (clock, time scale)."""
     out = []
-    for flag, key in (("wifi_delay", "network.wifi.delay_ms"), ("wifi_jitter", "network.wifi.jitter_ms"),
-                      ("eth_delay", "network.eth.delay_ms"), ("eth_jitter", "network.eth.jitter_ms")):
-        value = getattr(args, flag, None)
-        if value is not None:
-            out.append(f"{key}={value}")
-    if getattr(args, "loss", None) is not None:
-        out += [f"network.wifi.loss={args.loss}", f"network.eth.loss={args.loss}"]
     if getattr(args, "clock", None):
         out.append(f"lab.clock={args.clock}")
     if getattr(args, "time_scale", None) is not None:
@@ -336,11 +330,6 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("simulated", "realtime"), default=None,
                    help="simulated: the lab waits for every agent (default); realtime: wall-clock periods")
     p.add_argument("--time-scale", type=float, default=None, help="real time only: wall s per simulated s (default 1)")
-    p.add_argument("--wifi-delay", type=float, default=None, metavar="MS", help="mean one-way WiFi delay [ms]")
-    p.add_argument("--wifi-jitter", type=float, default=None, metavar="MS", help="WiFi delay standard deviation [ms]")
-    p.add_argument("--eth-delay", type=float, default=None, metavar="MS", help="mean one-way Ethernet delay [ms]")
-    p.add_argument("--eth-jitter", type=float, default=None, metavar="MS", help="Ethernet delay standard deviation [ms]")
-    p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability of every WiFi and Ethernet link")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop the run after this many wall seconds")
     p.add_argument("--kill-agent", dest="kills", type=parse_kill, action="append", default=[], metavar="ID@STEP",
                    help="fault injection: SIGKILL agent ID's process at step STEP (repeatable)")

@@ -8,6 +8,12 @@ end (and on Ctrl-C, for what is finished) the results are collected into ``DIR/r
 row per run: parameters, status and every summary key, nested keys joined with dots),
 ``DIR/table.md`` (means and spread per setting) and the figures (``DIR/fig_*.png``), see
 :mod:`deploy.study.results`.
+
+Network settings (``--eth-delay`` ... ``--loss``, one value or a list each) work in both runtimes.
+In-process (the default) they put every message and every computation on the simulated time line
+(``sim.timing = auto`` becomes ``modelled``, see :mod:`deploy.inprocess`): a delay sweep then gives
+the same decisions on every machine and costs no real time; the fleet runtime (``--clock realtime``)
+validates it.
 """
 
 from __future__ import annotations
@@ -76,6 +82,7 @@ class ExperimentSpec:
     config: str | None
     overrides: tuple[str, ...]
     scenario_family: str | None = None  # every run on this family's scenarios (None: the formation)
+    jitter_fraction: float | None = None  # a link's jitter, where not swept: this fraction of its delay
 
     def grid(self) -> list[RunParams]:
         axes = [self.network.get(a) or (None,) for a in NETWORK_AXES]
@@ -106,6 +113,16 @@ def _float_list(text: str) -> tuple[float, ...]:
     return tuple(out)
 
 
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 10, got {text!r}") from None
+    if not 0 <= value <= 10:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 10, got {text!r}")
+    return value
+
+
 def _controllers(text: str) -> tuple[str, ...]:
     out = tuple(c.strip() for c in text.split(",") if c.strip())
     bad = [c for c in out if c not in ("scdmpc", "cmpc")]
@@ -129,7 +146,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for axis, flag in NETWORK_FLAGS.items():
         unit = "probability" if axis == "loss" else "ms"
         p.add_argument(flag, dest=axis, type=_float_list, default=None, metavar="LIST",
-                       help=f"fleet runtime: {axis.replace('_', ' ').replace(' ms', '')} [{unit}], one value or a list (a sweep)")
+                       help=f"{axis.replace('_', ' ').replace(' ms', '')} [{unit}], one value or a list (a sweep)")
+    p.add_argument("--jitter-fraction", type=_fraction, default=None, metavar="F",
+                   help="each link's jitter (where not given) is this fraction of its delay, e.g. 0.2")
     p.add_argument("--clock", choices=("simulated", "realtime"), default=None,
                    help="fleet runtime: lab clock (default simulated; delays only change decisions in realtime)")
     p.add_argument("--time-scale", type=float, default=None, help="fleet runtime, realtime clock: wall s per simulated s")
@@ -144,18 +163,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def spec_from_args(args: argparse.Namespace) -> ExperimentSpec:
     network = {a: getattr(args, a) for a in NETWORK_AXES}
     if args.runtime == "inprocess":
-        given = [NETWORK_FLAGS[a] for a, v in network.items() if v is not None]
-        given += [f for f, v in (("--clock", args.clock), ("--time-scale", args.time_scale), ("--timeout", args.timeout))
-                  if v is not None]
+        given = [f for f, v in (("--clock", args.clock), ("--time-scale", args.time_scale), ("--timeout", args.timeout))
+                 if v is not None]
         if given:
-            raise ConfigError(f"{', '.join(given)}: only with --runtime fleet (the in-process simulation has an ideal network)")
+            raise ConfigError(f"{', '.join(given)}: only with --runtime fleet (in-process runs are on the simulated time line)")
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     return ExperimentSpec(runtime=args.runtime, controllers=tuple(args.controllers), vehicles=tuple(args.vehicles),
                           seeds=tuple(args.seeds), network=network, duration_s=args.duration, clock=args.clock,
                           time_scale=args.time_scale, timeout_s=args.timeout,
                           config=str(args.config.resolve()) if args.config else None, overrides=tuple(args.overrides),
-                          scenario_family=args.scenario_family)
+                          scenario_family=args.scenario_family, jitter_fraction=args.jitter_fraction)
 
 
 def run_command(spec: ExperimentSpec, run: RunParams, out: Path) -> list[str]:
@@ -171,11 +189,14 @@ def run_command(spec: ExperimentSpec, run: RunParams, out: Path) -> list[str]:
         cmd += ["--config", spec.config]
     for o in spec.overrides:
         cmd += ["--set", o]
+    for axis, flag in NETWORK_FLAGS.items():
+        value = getattr(run, axis)
+        if value is None and spec.jitter_fraction is not None and axis.endswith("_jitter_ms"):
+            delay = getattr(run, axis.replace("_jitter_ms", "_delay_ms"))
+            value = None if delay is None else delay * spec.jitter_fraction
+        if value is not None:
+            cmd += [flag, repr(value)]
     if spec.runtime == "fleet":
-        for axis, flag in NETWORK_FLAGS.items():
-            value = getattr(run, axis)
-            if value is not None:
-                cmd += [flag, repr(value)]
         for flag, value in (("--clock", spec.clock), ("--time-scale", spec.time_scale), ("--timeout", spec.timeout_s)):
             if value is not None:
                 cmd += [flag, str(value)]

@@ -237,3 +237,60 @@ def test_a_late_commit_of_the_previous_step_is_waited_for_and_used_and_an_early_
     assert decided["late"][2] == decided["in order"][2] == "ok"
     for k in (0, 1):
         assert np.array_equal(decided["late"][k], decided["in order"][k])
+
+
+@pytest.mark.parametrize("family, n", [("swap", 4), ("crossing", 4)])
+def test_any_member_may_stay_on_its_committed_plan_over_the_window(family, n):
+    """The fallback's safety argument, checked on the plans: a member whose leader's message or whose own
+    command comes late stays on its committed plan; every new plan keeps d_safe to it over the first
+    ``committed_robust_steps`` periods (after them everyone knows and re-plans)."""
+    d_safe, w = CFG.controller.safety_distance_m, CFG.controller.committed_robust_steps
+    checked = []
+
+    def check(step, controllers):
+        for c in controllers:
+            if c.result.metrics.status != "ok":
+                continue
+            plan = c.result.plans[c.id]
+            for q in c.s.cluster:
+                if q != c.id:
+                    checked.append(min_distance_between_samples(plan[1:w + 1, :2], c.s.committed[q][1:w + 1, :2]))
+                    assert checked[-1] >= d_safe - 5e-3 - 1e-9, (step, c.id, q, checked[-1])
+
+    summary = _closed_loop(family_scenario(family, n, 1, CFG), 150, check)
+    assert summary["reached_formation"] and summary["collisions"] == 0
+    assert checked and min(checked) < d_safe + 0.1  # not vacuous: members came close
+
+
+def _timed(family: str, n: int, seconds: float, *overrides: str) -> dict:
+    cfg = build_config({}, [f"sim.duration_s={seconds}", *overrides])
+    return simulate(family_scenario(family, n, 1, cfg), cfg, "scdmpc").summary
+
+
+@pytest.mark.parametrize("cut_ms", [15, 60, 120])
+def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cut_ms):
+    """From step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its commands
+    still do): members wait for its plans in vain, the others miss its commits. They keep their committed
+    plans; nobody comes closer than the safety distance."""
+    from lab_sim.core import Delivery, Dropped, Relay
+
+    real = Relay.fabric
+    cut_ns = 5 * 200_000_000 + cut_ms * 1_000_000
+
+    def fabric(self, src, vehicle_ids, n, payload, sent_ns, now_ns):
+        out = real(self, src, vehicle_ids, n, payload, sent_ns, now_ns)
+        if src != 0 or sent_ns < cut_ns:
+            return out
+        return [Dropped(d.link, d.src, d.dst, d.payload, d.sent_ns, "eth") if isinstance(d, Delivery) else d for d in out]
+
+    monkeypatch.setattr(Relay, "fabric", fabric)
+    s = _timed("swap", 4, 12, "network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10")
+    assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+    assert s["deadline_misses"] > 0  # not vacuous: the others did wait for agent 0
+
+
+def test_delays_longer_than_the_period_cost_no_safety():
+    """Ethernet 300 ms (jitter 60): no message of a step arrives within it; commits arrive a step late."""
+    s = _timed("swap", 4, 15, "network.eth.delay_ms=300", "network.eth.jitter_ms=60", "network.wifi.delay_ms=30",
+               "network.wifi.jitter_ms=6")
+    assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01

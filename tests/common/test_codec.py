@@ -68,3 +68,17 @@ def test_wrong_type_schema_and_fields():
                       plans=np.full((1, 2, 5), np.nan))
     with pytest.raises(CodecError, match="NaN"):
         codec.decode(codec.encode(bad))
+
+
+def test_a_field_added_later_with_a_default_may_be_missing_an_unknown_one_may_not():
+    # logs written before VehicleStates.command_steps and PlanMessage.turns_until existed still decode
+    obj = msgpack.unpackb(codec.encode(SAMPLES[0]))
+    del obj["f"]["command_steps"]
+    old = codec.decode(msgpack.packb(obj), VehicleStates)
+    assert old.command_step(0) is None and old.step == 3
+    obj = msgpack.unpackb(codec.encode(SAMPLES[1]))
+    del obj["f"]["turns_until"]
+    assert codec.decode(msgpack.packb(obj), PlanMessage).turns_until == -1
+    obj["f"]["surprise"] = 1
+    with pytest.raises(CodecError, match="fields"):
+        codec.decode(msgpack.packb(obj))

@@ -70,7 +70,7 @@ def test_run_ids_name_every_swept_value():
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--eth-delay", "5"], "only with --runtime fleet"),
+    (["--clock", "realtime"], "only with --runtime fleet"),
     (["--vehicles", "40"], "start"),
     (["--controllers", "dmpc"], "expected a list of scdmpc, cmpc"),
     (["--runtime", "fleet", "--eth-delay", "5,x"], "expected a number"),

@@ -71,3 +71,36 @@ def test_small_instance_of_each_family_in_closed_loop(family, n, variant):
     s = simulate(family_scenario(family, n, 1, cfg), cfg, "scdmpc").summary
     assert s["reached_formation"] and s["collisions"] == 0 and s["deadlocks"] == 0
     assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
+
+
+NETWORK = ["network.eth.delay_ms=50", "network.eth.jitter_ms=10", "network.wifi.delay_ms=30",
+           "network.wifi.jitter_ms=6", "network.eth.loss=0.05", "network.wifi.loss=0.05"]
+
+
+@pytest.mark.parametrize("controller", ["scdmpc", "cmpc"])
+def test_modelled_timing_is_deterministic_to_the_last_digit(controller):
+    """Delays, jitter, loss and computation on the simulated time line: two runs give identical summaries
+    (computation times included: they are modelled, not measured)."""
+    cfg = build_config({}, ["sim.duration_s=4", *NETWORK])
+    a = simulate(formation(3, 5, cfg), cfg, controller)
+    b = simulate(formation(3, 5, cfg), cfg, controller)
+    assert a.summary == b.summary and np.array_equal(a.trajectory, b.trajectory)
+    net = a.summary["network"]
+    assert sum(net["messages_dropped"].values()) > 0 and net["wifi_delay_ms"]["p50"] == pytest.approx(30, abs=8)
+
+
+def test_auto_timing_is_ideal_without_delays_and_modelled_with_any():
+    from deploy.inprocess import timing_of
+
+    assert timing_of(build_config({}, [])) == "ideal"
+    assert timing_of(build_config({}, ["network.eth.loss=0.01"])) == "modelled"
+    assert timing_of(build_config({}, ["network.eth.loss=0.01", "sim.timing=ideal"])) == "ideal"
+    assert timing_of(build_config({}, ["sim.timing=modelled"])) == "modelled"
+
+
+def test_a_delay_longer_than_the_deadline_is_a_deadline_miss_on_the_simulated_time_line():
+    """WiFi 120 ms each way: no command can reach its vehicle within the 200 ms period (deadline 180 ms after
+    the send, less 120): every step misses, on any machine, and the vehicles never leave their start."""
+    cfg = build_config({}, ["sim.duration_s=2", "network.wifi.delay_ms=120"])
+    s = simulate(formation(2, 1, cfg), cfg, "cmpc").summary
+    assert s["deadline_misses"] == 10 and not s["reached_formation"] and s["collisions"] == 0
