@@ -140,6 +140,16 @@ def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int,
     return sorted(out)
 
 
+def greedy_colouring(adj: dict[int, tuple[int, ...]], vertices: list[int]) -> dict[int, int]:
+    """Colour of each vertex (0, 1, ...): in id order, the smallest colour no smaller conflicting vertex has;
+    vertices of one colour do not conflict. Every agent that knows the same plans derives the same."""
+    colour: dict[int, int] = {}
+    for v in sorted(vertices):
+        used = {colour[q] for q in adj.get(v, ()) if q in colour}
+        colour[v] = next(c for c in range(len(vertices) + 1) if c not in used)
+    return colour
+
+
 def _grow(group: set[int], frontier: list[int], adj: dict[int, tuple[int, ...]], allowed: set[int],
           limit: int) -> set[int]:
     """Breadth first from ``frontier`` over ``allowed`` vehicles, smallest id first, up to ``limit``."""
@@ -176,7 +186,7 @@ class CommitStep:
     inbox: dict[int, PlanMessage] = field(default_factory=dict)  # this step's commits by sender
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
     turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
-    mover: int | None = None  # taking turns: the one vehicle of my component that re-plans in this step
+    moving: bool | None = None  # taking turns: whether I re-plan in this step (None: not taking turns)
     solver_time_ns: int = 0
     solver_failures: int = 0
     solves: int = 0
@@ -260,7 +270,7 @@ class CommittedAgent(SingleVehicleAgent):
             out = self._hold("hold void")
         elif self.id in s.parked:
             out = self._decide(s.committed[self.id], "at goal", held=False, depth=0)
-        elif s.mover is not None and s.mover != self.id:
+        elif s.moving is False:
             out = self._decide(s.committed[self.id], "turn", held=False, depth=0)
         elif s.leader == self.id:
             out = self._lead()
@@ -354,13 +364,15 @@ class CommittedAgent(SingleVehicleAgent):
         s.cluster = next((g for g in groups if self.id in g), (self.id,))
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())
                                  if q not in s.cluster and q in leader_of and leader_of[q] < s.leader}))
-        # taking turns: after a deadline miss in it, a conflict component plans one vehicle per step (in
-        # id order, by step), alone against everyone's committed plans; nobody waits for anybody
+        # taking turns: after a deadline miss in it, a conflict component re-plans one colour class of its
+        # conflict graph per step (vehicles that do not conflict may re-plan at once), each vehicle alone
+        # against everyone's committed plans; nobody waits for anybody
         component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
             if self.id in planners else []
         s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, -1) for q in component), default=-1)
         if s.turns_until >= s.step and len(component) > 1:
-            s.mover = component[s.step % len(component)]
+            colour = greedy_colouring(s.conflicts, component)
+            s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
             s.cluster, s.higher = (self.id,), ()
 
     def _parked(self, q: int) -> bool:

@@ -294,3 +294,14 @@ def test_delays_longer_than_the_period_cost_no_safety():
     s = _timed("swap", 4, 15, "network.eth.delay_ms=300", "network.eth.jitter_ms=60", "network.wifi.delay_ms=30",
                "network.wifi.jitter_ms=6")
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+
+
+@settings(max_examples=200, deadline=None)
+@given(graphs())
+def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
+    from agent.committed import greedy_colouring
+
+    colour = greedy_colouring(adj, list(adj))
+    assert set(colour) == set(adj)
+    assert all(colour[a] != colour[b] for a in adj for b in adj[a])
+    assert max(colour.values(), default=0) <= max((len(v) for v in adj.values()), default=0)  # at most degree + 1
