@@ -208,6 +208,7 @@ class CommittedAgent(SingleVehicleAgent):
         # this step's state list (its sender got the state list first), so plans are kept by step
         self._plans: dict[int, dict[int, np.ndarray]] = {}
         self._turns: dict[int, dict[int, int]] = {}  # vehicle -> {step: the turns_until its commit reported}
+        self._missed_plans = -2  # the last step in which I missed my deadline waiting for plans
         self._early: dict[int, list[PlanMessage]] = {}
 
     # -- the Controller interface -----------------------------------------------------------
@@ -514,8 +515,12 @@ class CommittedAgent(SingleVehicleAgent):
                 deadline_missed: bool = False) -> list[PlanMessage]:
         s = self.s
         turns = s.turns_until
-        if deadline_missed and not s.missing:  # a cluster that could not agree in time takes turns for a while
-            turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
+        if deadline_missed and not s.missing:
+            # a cluster that could not agree in time twice in a row (not one lost message: a delay or a
+            # computation that does not fit the period) takes turns for a while
+            if self._missed_plans == s.step - 1:
+                turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
+            self._missed_plans = s.step
         self._keep_plan(self.id, s.step, plan, turns)
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,

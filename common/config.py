@@ -89,8 +89,8 @@ class ControllerConfig:
                                      "distance to the committed plans of its cluster and of the clusters before it (any "
                                      "vehicle may stay on its committed plan when a message or command comes late)",
                                      lo=0, hi=50)
-    committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss in a cluster, its conflict component "
-                                    "takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
+    committed_turns_steps: int = _f(10, "steps", "committed: after deadline misses in two steps in a row in a cluster, its "
+                                    "conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)

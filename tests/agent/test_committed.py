@@ -305,3 +305,54 @@ def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
     assert set(colour) == set(adj)
     assert all(colour[a] != colour[b] for a in adj for b in adj[a])
     assert max(colour.values(), default=0) <= max((len(v) for v in adj.values()), default=0)  # at most degree + 1
+
+
+def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]], object]:
+    """Crossing 4 on the simulated time line (5 ms links, a compute node 5 times as fast as this machine, so
+    that no solve misses a deadline by itself); ``drop`` = (kind, step, phase, receiver): that one message
+    is lost. Returns the summary, the statuses of every step and the dropped message."""
+    from common import codec
+    from common.messages import PlanMessage
+    from lab_sim.core import CommandDelivery, Dropped, PlanDelivery, Relay, StateDelivery
+
+    dropped = {}
+    if drop is not None:
+        kind, step, phase, receiver = drop
+        cls = {"state": StateDelivery, "plan": PlanDelivery, "command": CommandDelivery}[kind]
+        real = Relay._send
+
+        def send(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra):
+            if not dropped and c is cls and dst == Node.agent(receiver):
+                msg = codec.decode(payload)
+                if msg.step == step and (phase is None or (isinstance(msg, PlanMessage) and msg.phase == phase)):
+                    dropped["msg"] = msg
+                    return Dropped(link, src, dst, payload, sent_ns, cause)
+            return real(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra)
+
+        monkeypatch.setattr(Relay, "_send", send)
+    seen: dict[int, set[str]] = {}
+    cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=5", "network.wifi.delay_ms=5",
+                            "sim.compute_per_work_us=1"])
+    summary = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc",
+                       inspect=lambda k, cs: seen.__setitem__(k, {c.result.metrics.status for c in cs if c.result})).summary
+    return summary, seen, dropped.get("msg")
+
+
+@pytest.mark.parametrize("drop", [("state", 0, None, 1), ("state", 8, None, 0), ("command", 8, None, 2),
+                                  ("plan", 8, 4, 1), ("plan", 8, 3, 2)],
+                         ids=["state list of step 0", "state list", "command", "leader's plans", "commit"])
+def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop):
+    from common.messages import PHASE_COMMIT
+
+    _, base, _ = _statuses(monkeypatch, None)
+    summary, seen, msg = _statuses(monkeypatch, drop)
+    assert msg is not None  # the message existed and was dropped
+    k = msg.step + (1 if getattr(msg, "phase", None) == PHASE_COMMIT else 0)  # a commit is used in the next step
+    # a message waited for in vain ends in "deadline"; later steps differ from the run without the loss
+    # (the trajectories part), but nobody waits in vain again
+    bad = {"deadline", "turn", "hold void"}
+    hit = {step for step, st in seen.items() if st & bad} - {step for step, st in base.items() if st & bad}
+    assert hit <= {k}, (hit, k)
+    if drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
+        assert hit == {k}
+    assert summary["reached_formation"] and summary["collisions"] == 0 and "turn" not in set().union(*seen.values())
