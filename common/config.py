@@ -256,7 +256,8 @@ class LabConfig:
     ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1, hi=3600.0)
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
                                lo=0.01, hi=600.0)
-    untimed_first_step: bool = _f(True, "-", "real time: start the clock once every agent has answered step 0")
+    untimed_first_step: bool = _f(True, "-", "real time (and in-process modelled timing): start the clock once every "
+                                  "agent has answered step 0")
     inbox_capacity: int = _f(20000, "messages", "the lab's inbox; samples beyond it are dropped and counted (inbox_full)",
                              lo=100, hi=10_000_000)
     agent_inbox_capacity: int = _f(5000, "messages", "each agent process's inbox; samples beyond it are dropped and counted",

@@ -19,7 +19,8 @@ encoded and decoded by the codec; a message goes to every agent of its sender's 
   variable, see :data:`agent.ocp.SOLVER_WORK_WEIGHT`), so its answers leave later; the agents' deadlines (``controller.deadline_fraction``
   of the period, less the state list's delay) fall on the same line, and a command reaches the
   plant when it arrives (at the next 50 Hz sub-step; one that arrives after its first period is
-  refused, as in the lab). Nothing depends on the machine's speed: the same seed gives the same
+  refused, as in the lab). With ``lab.untimed_first_step`` step 0 is decided before the clock
+  starts, as in the real-time lab. Nothing depends on the machine's speed: the same seed gives the same
   run everywhere, for any N and any delay.
 """
 
@@ -123,16 +124,20 @@ class TimedBus:
         self.answered = [True] * n  # its current step's commands have left
         self.step_compute_ms: dict[int, float] = {}
         self.messages = 0
+        self.timed = True
 
     def _push(self, due_ns: int, kind: str, k: int, item: Any) -> None:
         heapq.heappush(self.events, (due_ns, next(self._order), kind, k, item))
 
-    def start_step(self, states_msg: VehicleStates) -> None:
-        """The lab sends the step's state list (over each controller's WiFi link)."""
+    def start_step(self, states_msg: VehicleStates, timed: bool = True) -> None:
+        """The lab sends the step's state list (over each controller's WiFi link); ``timed``: with deadlines."""
+        self.timed = timed
         payload = codec.encode(states_msg)
         for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns):
             if isinstance(d, Delivery):
                 self._push(d.due_ns, "state", self.index[d.dst], d)
+                if not timed:
+                    self.answered[self.index[d.dst]] = False  # step 0 waits for it (a lost one: not)
 
     def run_until(self, t_ns: int) -> None:
         """Handle every event due at or before ``t_ns``, in time order."""
@@ -161,8 +166,9 @@ class TimedBus:
             self.compute_ns[k] = self.solver_ns[k] = 0
             self.answered[k] = False
             deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)
-            out += c.begin_step(msg, deadline)
-            self._push(deadline, "tick", k, msg.step)
+            out += c.begin_step(msg, deadline if self.timed else None)
+            if self.timed:
+                self._push(deadline, "tick", k, msg.step)
         elif kind == "plan":
             self.relay.delivered(item, due)
             c.receive(codec.decode(item.payload, PlanMessage))
@@ -174,6 +180,27 @@ class TimedBus:
                 return
             out += c.advance(start)
         self._emit(k, out, start)
+
+    def untimed_first_step(self) -> None:
+        """Step 0 before the clock starts (``lab.untimed_first_step``, as in the real-time lab): every event
+        until every controller has answered, its commands taken at time 0; then the time line starts
+        there (what is still on its way keeps its remaining delay)."""
+        t = 0
+        while self.events and not all(self.answered):
+            due, _, kind, k, item = heapq.heappop(self.events)
+            t = due
+            if kind == "command":
+                self.relay.delivered(item, due)
+                self.core.apply_command(item.command, 0)
+            elif kind != "tick":
+                self._activate(k, due, kind, item)
+        while self.events and self.events[0][2] == "command":  # the last answers' commands, still on their way
+            due, _, _, _, item = heapq.heappop(self.events)
+            self.relay.delivered(item, due)
+            self.core.apply_command(item.command, 0)
+        self.events = [(max(due - t, 0), order, kind, k, item) for due, order, kind, k, item in self.events]
+        heapq.heapify(self.events)
+        self.free_at = [max(f - t, 0) for f in self.free_at]
 
     def _emit(self, k: int, out: list[PlanMessage], start: int) -> None:
         """Charge the activation's modelled time; its messages and (once decided) commands leave after it."""
@@ -278,7 +305,10 @@ def _modelled_step(bus: TimedBus, core: LabCore, step: int,
                    inspect: Callable[[int, list[Controller]], None] | None) -> FinishedStep:
     """One period on the simulated time line: events and the plant's sub-steps interleaved."""
     states_msg = core.begin_step(step)
-    bus.start_step(states_msg)
+    untimed = step == 0 and core.cfg.lab.untimed_first_step
+    bus.start_step(states_msg, timed=not untimed)
+    if untimed:
+        bus.untimed_first_step()
     t0, substeps = states_msg.sim_time_ns, core.cfg.sim.plant_substeps
     sub_ns = core.dt_ns // substeps
     substates: list[np.ndarray] = []

@@ -100,7 +100,11 @@ def test_auto_timing_is_ideal_without_delays_and_modelled_with_any():
 
 def test_a_delay_longer_than_the_deadline_is_a_deadline_miss_on_the_simulated_time_line():
     """WiFi 120 ms each way: no command can reach its vehicle within the 200 ms period (deadline 180 ms after
-    the send, less 120): every step misses, on any machine, and the vehicles never leave their start."""
+    the send, less 120): every timed step misses, on any machine. Step 0 is untimed by default (decided
+    before the clock starts, as in the real-time lab); without that the vehicles never leave their start."""
     cfg = build_config({}, ["sim.duration_s=2", "network.wifi.delay_ms=120"])
     s = simulate(formation(2, 1, cfg), cfg, "cmpc").summary
-    assert s["deadline_misses"] == 10 and not s["reached_formation"] and s["collisions"] == 0
+    assert s["deadline_misses"] == 9 and s["collisions"] == 0
+    cfg = build_config({}, ["sim.duration_s=2", "network.wifi.delay_ms=120", "lab.untimed_first_step=false"])
+    out = simulate(formation(2, 1, cfg), cfg, "cmpc")
+    assert out.summary["deadline_misses"] == 10 and np.abs(out.trajectory - out.trajectory[0]).max() == 0.0
