@@ -208,7 +208,6 @@ class CommittedAgent(SingleVehicleAgent):
         # this step's state list (its sender got the state list first), so plans are kept by step
         self._plans: dict[int, dict[int, np.ndarray]] = {}
         self._turns: dict[int, dict[int, int]] = {}  # vehicle -> {step: the turns_until its commit reported}
-        self._missed_plans = -2  # the last step in which I missed my deadline waiting for plans
         self._early: dict[int, list[PlanMessage]] = {}
 
     # -- the Controller interface -----------------------------------------------------------
@@ -447,7 +446,7 @@ class CommittedAgent(SingleVehicleAgent):
         if held:
             plans = mine
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
-        out = [self._cluster_message(members, plans, held, depth)] if len(members) > 1 else []
+        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
 
@@ -500,27 +499,27 @@ class CommittedAgent(SingleVehicleAgent):
         if s.leader == self.id and len(s.cluster) > 1:
             held = np.array([s.committed[j] if j in s.committed else
                              braking_plan(s.states[j], self.model, self.n_p, self.dt_s) for j in s.cluster])
-            out.append(self._cluster_message(list(s.cluster), held, held=True, depth=0))
+            out += self._cluster_message(list(s.cluster), held, held=True, depth=0)
         out += self._decide(plan, status, held=True, deadline_missed=deadline_missed, depth=0)
         self._stamp_time()
         return out
 
-    def _cluster_message(self, members: list[int], plans: np.ndarray, held: bool, depth: int) -> PlanMessage:
-        """The leader's plans (M, T+1, 5) for its members; ``held``: they are the committed plans."""
-        return PlanMessage(sender=self.id, step=self.s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
-                           vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True,
-                           infeasible=held)
+    def _cluster_message(self, members: list[int], plans: np.ndarray, held: bool, depth: int) -> list[PlanMessage]:
+        """The leader's plans (M, T+1, 5) for its members (``held``: they are the committed plans), in
+        ``controller.committed_copies`` copies."""
+        msg = PlanMessage(sender=self.id, step=self.s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
+                          vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True, infeasible=held)
+        return [msg] * self.cfg.controller.committed_copies
 
     def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,
                 deadline_missed: bool = False) -> list[PlanMessage]:
         s = self.s
         turns = s.turns_until
-        if deadline_missed and not s.missing:
-            # a cluster that could not agree in time twice in a row (not one lost message: a delay or a
-            # computation that does not fit the period) takes turns for a while
-            if self._missed_plans == s.step - 1:
-                turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
-            self._missed_plans = s.step
+        if deadline_missed:
+            # a message waited for in vain (late or lost): my cluster may not have agreed (its other members
+            # may follow plans made with mine); my component takes turns for a while, which needs no
+            # agreement within a step
+            turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
         self._keep_plan(self.id, s.step, plan, turns)
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
@@ -529,8 +528,9 @@ class CommittedAgent(SingleVehicleAgent):
                                inconsistency_m=0.0, neighbours=s.conflicts.get(self.id, ()), status=status)
         self.result = StepResult(commands=(command,), metrics=metrics, plans={self.id: plan}, copies={self.id: plan})
         ids = np.array(sorted((self.id, *s.recipients)), dtype=np.int64)
-        return [PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
-                            plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns)]
+        commit = PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
+                             plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns)
+        return [commit] * self.cfg.controller.committed_copies
 
     def _stamp_time(self) -> None:
         if self.result is not None and self.s is not None:

@@ -85,13 +85,15 @@ class ControllerConfig:
     committed_tube_m: float = _f(0.2, "m", "committed: a new plan keeps within this of the vehicle's committed plan at every "
                                  "sample (vehicles whose committed plans stay 2x this plus d_safe apart re-plan in parallel)",
                                  lo=0.01, hi=2.0)
-    committed_robust_steps: int = _f(2, "1", "committed: over this many first periods a new plan also keeps the safety "
+    committed_robust_steps: int = _f(4, "1", "committed: over this many first periods a new plan also keeps the safety "
                                      "distance to the committed plans of its cluster and of the clusters before it (any "
                                      "vehicle may stay on its committed plan when a message or command comes late)",
                                      lo=0, hi=50)
-    committed_turns_steps: int = _f(10, "steps", "committed: after deadline misses in two steps in a row in a cluster, its "
-                                    "conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
+    committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss (a message waited for in vain), the "
+                                    "agent's conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
+    committed_copies: int = _f(2, "1", "committed: every commit and cluster message is sent this many times (a lost "
+                               "copy costs nothing while another arrives)", lo=1, hi=5)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
     committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",

@@ -310,7 +310,7 @@ def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
 def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]], object]:
     """Crossing 4 on the simulated time line (5 ms links, a compute node 5 times as fast as this machine, so
     that no solve misses a deadline by itself); ``drop`` = (kind, step, phase, receiver): that one message
-    is lost. Returns the summary, the statuses of every step and the dropped message."""
+    is lost (every copy of it). Returns the summary, the statuses of every step and the dropped message."""
     from common import codec
     from common.messages import PlanMessage
     from lab_sim.core import CommandDelivery, Dropped, PlanDelivery, Relay, StateDelivery
@@ -322,10 +322,10 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
         real = Relay._send
 
         def send(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra):
-            if not dropped and c is cls and dst == Node.agent(receiver):
+            if c is cls and dst == Node.agent(receiver) and dropped.get("payload", payload) == payload:
                 msg = codec.decode(payload)
                 if msg.step == step and (phase is None or (isinstance(msg, PlanMessage) and msg.phase == phase)):
-                    dropped["msg"] = msg
+                    dropped["msg"], dropped["payload"] = msg, payload  # every copy of it
                     return Dropped(link, src, dst, payload, sent_ns, cause)
             return real(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra)
 
@@ -348,11 +348,12 @@ def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypa
     summary, seen, msg = _statuses(monkeypatch, drop)
     assert msg is not None  # the message existed and was dropped
     k = msg.step + (1 if getattr(msg, "phase", None) == PHASE_COMMIT else 0)  # a commit is used in the next step
-    # a message waited for in vain ends in "deadline"; later steps differ from the run without the loss
-    # (the trajectories part), but nobody waits in vain again
-    bad = {"deadline", "turn", "hold void"}
+    # a message waited for in vain ends in "deadline" in its step (and lets the component take turns for a
+    # while); later steps differ from the run without the loss (the trajectories part), but nobody waits in
+    # vain again
+    bad = {"deadline", "hold void"}
     hit = {step for step, st in seen.items() if st & bad} - {step for step, st in base.items() if st & bad}
     assert hit <= {k}, (hit, k)
     if drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
         assert hit == {k}
-    assert summary["reached_formation"] and summary["collisions"] == 0 and "turn" not in set().union(*seen.values())
+    assert summary["reached_formation"] and summary["collisions"] == 0
