@@ -370,10 +370,28 @@ class CommittedAgent(SingleVehicleAgent):
         component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
             if self.id in planners else []
         s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, -1) for q in component), default=-1)
+        if any(self._not_taken(q) for q in component):
+            # a vehicle is not on the plan it committed (its command came late or was lost): its cluster did
+            # not agree, whatever the messages said; the state list shows it to everyone alike
+            s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
         if s.turns_until >= s.step and len(component) > 1:
             colour = greedy_colouring(s.conflicts, component)
             s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
             s.cluster, s.higher = (self.id,), ()
+
+    def _not_taken(self, q: int) -> bool:
+        """Vehicle q committed a new plan in the previous step, and the state list says it follows an older
+        command whose plan differs (a hold or a turn not taken changes nothing)."""
+        s = self.s
+        c = s.command_steps.get(q)
+        if s.step == 0 or c is None or c >= s.step - 1:
+            return False
+        new, old = self._plans.get(q, {}).get(s.step - 1), self._plans.get(q, {}).get(c)
+        if new is None or old is None:
+            return False  # not known: q is missing (or skipped the step), which is handled as such
+        for _ in range(s.step - 1 - c):
+            old = shifted_committed(old)
+        return bool(np.abs(new[:, :2] - old[:, :2]).max() > 1e-9)
 
     def _parked(self, q: int) -> bool:
         """At rest within the goal tolerance: a cluster's OCP must not push it on (it cannot back up)."""
