@@ -56,4 +56,5 @@ def test_shortest_is_no_longer_than_any_word_or_the_straight_distance(start, goa
     paths = dubins.all_paths(start, goal, 0.5)
     best = dubins.shortest_path(start, goal, 0.5)
     assert best.length_m == min(p.length_m for p in paths)
-    assert best.length_m >= math.hypot(goal[0] - start[0], goal[1] - start[1]) - 1e-9
+    # (segments are computed to about 1e-8 m: a start 6e-9 m behind the goal gives the empty path)
+    assert best.length_m >= math.hypot(goal[0] - start[0], goal[1] - start[1]) - 1e-7
