@@ -144,10 +144,14 @@ class TimedBus:
         while self.events and self.events[0][0] <= t_ns:
             due, _, kind, k, item = heapq.heappop(self.events)
             if kind == "command":
-                self.relay.delivered(item, due)
-                self.core.apply_command(item.command, due)
+                self._command(item, due, due)
             else:
                 self._activate(k, due, kind, item)
+
+    def _command(self, d: Delivery, due: int, at_ns: int) -> None:
+        """A command reaches its vehicle at ``due`` on the link; the plant takes it as of ``at_ns``."""
+        self.relay.delivered(d, due)
+        self.core.apply_command(d.command, at_ns)  # type: ignore[attr-defined]
 
     def _activate(self, k: int, due: int, kind: str, item: Any) -> None:
         c = self.controllers[k]
@@ -190,14 +194,12 @@ class TimedBus:
             due, _, kind, k, item = heapq.heappop(self.events)
             t = due
             if kind == "command":
-                self.relay.delivered(item, due)
-                self.core.apply_command(item.command, 0)
-            elif kind != "tick":
+                self._command(item, due, 0)
+            else:
                 self._activate(k, due, kind, item)
         while self.events and self.events[0][2] == "command":  # the last answers' commands, still on their way
             due, _, _, _, item = heapq.heappop(self.events)
-            self.relay.delivered(item, due)
-            self.core.apply_command(item.command, 0)
+            self._command(item, due, 0)
         self.events = [(max(due - t, 0), order, kind, k, item) for due, order, kind, k, item in self.events]
         heapq.heapify(self.events)
         self.free_at = [max(f - t, 0) for f in self.free_at]
