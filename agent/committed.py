@@ -4,10 +4,11 @@ Every vehicle always has a *committed plan*: a trajectory over the horizon that 
 and that it follows unless it commits a new one. The invariant is that all committed plans keep the
 safety distance pairwise (at the samples and between them). A step keeps it, for agent i:
 
-1. i's committed plan C_i is its previous plan shifted by one period (it ends at rest, so the shift
-   appends a standing state); the others' committed plans C_q are their commit messages of the
-   previous step, shifted the same way. At step 0 every committed plan is the braking plan of the
-   vehicle's state (all agents derive the same from the state list).
+1. A vehicle's committed plan C_q is the plan of the command it follows (the state list's
+   ``command_steps``: normally the previous step's), shifted to now (a plan ends at rest, so each
+   shift appends a standing state); i knows it from q's commit of that step. At step 0, and for a
+   vehicle that follows no command, it is the braking plan of the vehicle's state (all agents derive
+   the same from the state list). A new plan's first period is C_q's (the period under way).
 2. Two vehicles *conflict* when their committed plans come closer than ``d_safe + 2 rho`` (rho =
    ``controller.committed_tube_m``): a new plan keeps within rho of its committed plan at every
    sample (the tube), so two vehicles that do not conflict may re-plan at the same time and still
@@ -41,7 +42,14 @@ A vehicle at rest at its goal is *parked*: it keeps standing (status ``at goal``
 cluster's member, so no cooperative plan pushes it past its goal, which forward driving could not
 undo; the others plan around it.
 
-Expected outcomes are status values: ``ok`` (a new plan), ``at goal``, ``hold`` (the cluster kept its
+Late and lost messages (docs/controller.md item 8): new plans also keep d_safe to the committed plans
+of the other members (and of the clusters before) over ``controller.committed_robust_steps`` periods,
+so any vehicle may end up on its committed plan; after a message waited for in vain, or a command that
+did not take effect, the conflict component *takes turns* (``turns_until`` in the commits): one colour
+class of its conflict graph re-plans per step, each vehicle alone against every plan in force.
+
+Expected outcomes are status values: ``ok`` (a new plan), ``at goal``, ``turn`` (taking turns, not mine),
+``hold`` (the cluster kept its
 committed plans: its plan failed the check), ``hold void`` (a vehicle in range, or mine, is farther than
 ``controller.plan_tolerance_m`` from where its committed plan says: that plan is void), ``deadline``
 (a message it waited for did not come in time; a late commit of the previous step is waited for
