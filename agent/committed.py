@@ -87,11 +87,13 @@ def interaction_radii_m(cfg: Config) -> tuple[float, float]:
     return hearing, hearing + 2 * v * cc.dt_s
 
 
-def shifted_committed(plan: np.ndarray) -> np.ndarray:
-    """A plan (T+1, 5) that ends at rest, one period later: the first state dropped, the last repeated."""
+def shifted_committed(plan: np.ndarray, periods: int = 1) -> np.ndarray:
+    """A plan (T+1, 5) that ends at rest, ``periods`` periods later: the first states dropped, the last
+    repeated at a standstill."""
     last = plan[-1].copy()
     last[SPEED] = 0.0
-    return np.vstack([plan[1:], last[None]])
+    k = min(max(periods, 0), len(plan))
+    return np.vstack([plan[k:], np.repeat(last[None], k, axis=0)])
 
 
 def conflict_threshold_m(cfg: Config) -> float:
@@ -355,9 +357,7 @@ class CommittedAgent(SingleVehicleAgent):
             if prev is None:
                 missing.append(q)
                 continue
-            plan = prev
-            for _ in range(s.step - c):  # the plan of the command it follows, shifted to now
-                plan = shifted_committed(plan)
+            plan = shifted_committed(prev, s.step - c)  # the plan of the command it follows, shifted to now
             if np.hypot(*(plan[0, :2] - s.states[q, :2])) > tol:
                 void.append(q)  # the vehicle is not where its plan says: that plan is void
             else:
@@ -397,8 +397,7 @@ class CommittedAgent(SingleVehicleAgent):
         new, old = self._plans.get(q, {}).get(s.step - 1), self._plans.get(q, {}).get(c)
         if new is None or old is None:
             return False  # not known: q is missing (or skipped the step), which is handled as such
-        for _ in range(s.step - 1 - c):
-            old = shifted_committed(old)
+        old = shifted_committed(old, s.step - 1 - c)
         return bool(np.abs(new[:, :2] - old[:, :2]).max() > 1e-9)
 
     def _parked(self, q: int) -> bool:
