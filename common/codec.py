@@ -4,11 +4,15 @@ Wire format: a msgpack map ``{"type": <class name>, "v": <schema>, "f": {field: 
 arrays become ``{"nd": [dtype, shape, raw bytes]}``. :func:`decode` validates the type, the
 schema version, the field set and the field types, and raises :class:`CodecError` (never anything
 else) for anything malformed, truncated or unexpected.
+
+The JSON view of a message (for viewers such as Foxglove, which cannot read msgpack) is
+:func:`to_json` with the JSON Schema :func:`json_schema`: the same fields, arrays as nested lists.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import Any
 
@@ -16,7 +20,7 @@ import msgpack
 import numpy as np
 
 from common.errors import CodecError
-from common.messages import MESSAGE_TYPES, SCHEMA_VERSION
+from common.messages import ARRAY_RANKS, MESSAGE_TYPES, SCHEMA_VERSION
 
 _ALLOWED_DTYPES = {"<f8", "<f4", "<i8", "<i4", "|u1"}
 
@@ -117,3 +121,40 @@ def decode(payload: bytes, expected: type | None = None) -> Any:
     if not isinstance(fields, dict) or not _REQUIRED[name] <= set(fields) <= set(hints):
         raise CodecError(f"{name}: fields do not match the schema")
     return cls(**{k: _check(v, hints[k], f"{name}.{k}") for k, v in fields.items()})
+
+
+# -- the JSON view --------------------------------------------------------------------------------------
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN or infinity
+    return value
+
+
+def to_json(message: Any) -> dict[str, Any]:
+    """A message as a JSON object: its fields, arrays as nested lists, non-finite floats as null."""
+    return {f.name: _jsonable(getattr(message, f.name)) for f in dataclasses.fields(message)}
+
+
+def _field_schema(cls_name: str, name: str, hint: Any) -> dict[str, Any]:
+    if hint is np.ndarray:
+        item: dict[str, Any] = {"type": "integer" if name in ("controlled", "command_steps", "vehicle_ids") else "number"}
+        for _ in range(ARRAY_RANKS[(cls_name, name)]):
+            item = {"type": "array", "items": item}
+        return item
+    if typing.get_origin(hint) is tuple:
+        return {"type": "array", "items": {"type": "integer"}}
+    return {bool: {"type": "boolean"}, int: {"type": "integer"}, str: {"type": "string"},
+            float: {"type": ["number", "null"]}}[hint]
+
+
+def json_schema(cls: type) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of :func:`to_json` of a message type, titled ``scdmpc.<Type>``."""
+    hints = _HINTS[cls.__name__]
+    props = {f.name: _field_schema(cls.__name__, f.name, hints[f.name]) for f in dataclasses.fields(cls)}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"scdmpc.{cls.__name__}",
+            "description": " ".join((cls.__doc__ or "").split()), "type": "object", "properties": props,
+            "required": sorted(props), "additionalProperties": False}

@@ -16,7 +16,7 @@ key                                    what
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
 ``P/lab/progress``                     lab -> launcher: progress (JSON)
 ``P/lab/truth``                        recorder only: ground-truth vehicle states
-``P/lab/step``                         recorder only: the lab's record of each step (StepRecord)
+``P/lab/step``                         lab -> recorder, viewers: the lab's record of each step (StepRecord)
 ``<prefix>/replay/control``            replay tool: pause / resume / toggle / stop
 =====================================  =========================================================
 

@@ -157,5 +157,14 @@ class StepRecord:
     schema: int = SCHEMA_VERSION
 
 
+ARRAY_RANKS: dict[tuple[str, str], int] = {
+    ("VehicleStates", "states"): 2, ("VehicleStates", "controlled"): 1, ("VehicleStates", "command_steps"): 1,
+    ("PlanMessage", "vehicle_ids"): 1, ("PlanMessage", "plans"): 3,
+    ("Command", "inputs"): 2, ("Command", "plan"): 2,
+    ("StepRecord", "states"): 2, ("StepRecord", "substates"): 3, ("StepRecord", "end_states"): 2,
+    ("StepRecord", "plans"): 3,
+}
+"""The number of dimensions of each array field (the JSON view writes arrays as nested lists)."""
+
 MESSAGE_TYPES: dict[str, type] = {cls.__name__: cls for cls in (VehicleStates, PlanMessage, Command, AgentMetrics,
                                                                  StepRecord)}

@@ -8,6 +8,7 @@ applied plans and the agents' :class:`AgentMetrics`; :meth:`RunMetrics.summary` 
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,11 +39,14 @@ class RunMetrics:
     safety_violations: int = 0
     uncoupled_plan_conflicts: int = 0
     reached_at_s: float | None = None
-    step_compute_ms: list[float] = field(default_factory=list)
-    step_solver_ms: list[float] = field(default_factory=list)
-    inconsistency: list[float] = field(default_factory=list)
-    sync_rounds: list[int] = field(default_factory=list)
-    outer_iterations: list[int] = field(default_factory=list)
+    keep_steps: bool = True  # keep every step's figures in per_step (False: only the last one; a long-running lab)
+    # per-step series the summary's maxima and percentiles need: packed arrays (8 bytes a value), so a
+    # long run's lab stays small
+    step_compute_ms: array = field(default_factory=lambda: array("d"))
+    step_solver_ms: array = field(default_factory=lambda: array("d"))
+    inconsistency: array = field(default_factory=lambda: array("d"))
+    sync_rounds: array = field(default_factory=lambda: array("q"))
+    outer_iterations: array = field(default_factory=lambda: array("q"))
     deadline_misses: int = 0
     fallbacks: int = 0
     solver_failures: int = 0
@@ -135,6 +139,8 @@ class RunMetrics:
         self.deadline_misses += deadline_missed or not agent_metrics or any(m.deadline_missed for m in agent_metrics)
         self.fallbacks += sum(m.fallback for m in agent_metrics)
         self.solver_failures += sum(m.solver_failures for m in agent_metrics)
+        if not self.keep_steps:
+            self.per_step.clear()
         self.per_step.append({"step": step, "t_s": t_s, "compute_ms": self.step_compute_ms[-1],
                               "path_dev_m": [round(float(d), 6) for d in path_dev],
                               "speed_dev_mps": [round(float(d), 6) for d in speed_dev],

@@ -145,7 +145,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     args.overrides = [*launch_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
-    summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills)
+    summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills,
+                        foxglove_port=args.foxglove)
     if not args.quiet:
         print_result(summary)
         net = summary["network"]
@@ -242,6 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="what a run's MCAP log holds: duration, channels, links, config, scenario")
     p.add_argument("log", type=Path, help="a run.mcap file")
     p.set_defaults(func=cmd_info)
+    from deploy.logs import repair
+
+    repair.add_arguments(sub.add_parser("repair", help="make a truncated (lab killed) or unindexed log a complete indexed "
+                                                       "one that seeking readers and Foxglove open"))
+    from deploy.foxglove import export
+
+    export.add_export_parser(sub)
     p = sub.add_parser("experiment", help="a grid of runs (controllers x vehicles x seeds x delays): results.csv, table.md, figures")
     from deploy.study import experiment
 

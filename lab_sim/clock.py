@@ -22,7 +22,6 @@ import numpy as np
 
 from common import codec
 from common.transport import reliable_put
-from lab_sim.recorder import step_views
 
 POLL_NS = 20_000_000
 
@@ -100,16 +99,13 @@ def run_realtime(lab: Any) -> None:
 
 
 def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool) -> bool:
-    """Record the current step (log, viewing channels, progress); True when the run is over."""
-    core, cfg = lab.core, lab.cfg
+    """Record the current step (log, viewers, progress); True when the run is over."""
+    core = lab.core
     done = core.finish_step(substates, deadline_missed, lab.inbox.overflows)
     record, now = done.record, time.time_ns()
-    lab.recorder.write(lab.keys.step_record(), codec.encode(record), link="sim", src="lab", dst="recorder",
-                       publish_ns=now, log_ns=now)
-    scene, values = step_views(record, core.metrics, done.counted, core.plans, cfg.controller.dt_s, cfg.vehicle.length_m,
-                               cfg.vehicle.width_m, now)
-    lab.recorder.write_json("/viz/scene", scene, schema="foxglove.SceneUpdate", log_ns=now)
-    lab.recorder.write_json("/viz/metrics", values, schema="scdmpc.StepMetrics", log_ns=now)
+    payload = codec.encode(record)
+    lab.recorder.write(lab.keys.step_record(), payload, link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
+    lab.pub(lab.keys.step_record()).put(payload)  # for viewers (the live view); no agent subscribes
     lab.recorder.flush()
     progress = {"step": record.step + 1, "total": core.n_steps, "reached": done.reached,
                 "lost": sorted(x.name for x in core.lost)}

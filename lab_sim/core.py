@@ -135,14 +135,15 @@ class FinishedStep:
 class LabCore:
     """The bookkeeping of one run's control steps; see the module docstring."""
 
-    def __init__(self, cfg: Config, scenario: Scenario, controller: str):
+    def __init__(self, cfg: Config, scenario: Scenario, controller: str, keep_steps: bool = True):
+        """keep_steps: keep every step's figures in ``metrics.per_step`` (the lab process does not: it runs for hours)."""
         self.cfg, self.scenario, self.controller = cfg, scenario, controller
         self.n = scenario.n
         self.nodes = controller_nodes(controller, self.n)
         self.dt_ns = int(round(cfg.controller.dt_s * 1e9))
         self.plant = Plant(VehicleModel(cfg.vehicle), np.array(scenario.starts), cfg.controller.dt_s / cfg.sim.plant_substeps,
                            cfg.sim.command_timeout_s, cfg.sim.stop_deceleration_mps2)
-        self.metrics = RunMetrics(cfg, scenario, scenario.paths(cfg), controller)
+        self.metrics = RunMetrics(cfg, scenario, scenario.paths(cfg), controller, keep_steps=keep_steps)
         self.alive: set[Node] = set()
         self.ever_alive: set[Node] = set()
         self.lost: set[Node] = set()

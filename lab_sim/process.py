@@ -51,7 +51,7 @@ class LabProcess:
     def __init__(self, spec: RunSpec, listen: str):
         self.spec, self.cfg, self.listen = spec, spec.cfg, listen
         self.keys = Keys(spec.run_id)
-        self.core = LabCore(self.cfg, spec.scenario, spec.controller)
+        self.core = LabCore(self.cfg, spec.scenario, spec.controller, keep_steps=False)
         self.relay = Relay(NetworkModel(self.cfg.network))
         self.inbox = Inbox(self.cfg.lab.inbox_capacity)
         self.events: list[tuple[int, int, Delivery]] = []  # (due wall ns, seq, delivery) heap

@@ -3,58 +3,107 @@
 One channel per key and per link kind; the exact msgpack bytes are logged with message encoding
 ``msgpack``; ``log_time`` is the delivery time and ``publish_time`` the send time (ns, wall clock).
 Every channel carries the metadata ``link`` (``eth``, ``wifi``, ``sim`` or ``dropped``), ``src``
-and ``dst``. Foxglove cannot decode msgpack, so derived channels are written in JSON with a JSON
-Schema: ``/viz/scene`` (``foxglove.SceneUpdate``: vehicles as cubes, plans as line strips) and
-``/viz/metrics`` (per-step figures). The run's config and scenario are an MCAP metadata record.
+and ``dst``. The lab's own JSON channel (``P/lab/netem``, the recorded link changes) has a full
+JSON Schema. The run's config and scenario are an MCAP metadata record. The log is the record of
+the run; the viewer-ready file (Foxglove schemas, simulated time, decoded protocol) is made from
+it by ``scdmpc export`` (:mod:`deploy.foxglove`), which the live view shares.
 
-Chunks are 256 KiB and the file is flushed after every chunk and every step, so a log whose
-writer was killed stays readable up to its last complete chunk. The log is written without chunk
-and message indexes: the writer keeps those in memory until the end, which grew the lab by
-0.55 MB a minute in a 20-minute run (measured: 10.9 MB per 527 MB of log with indexes, 1.5 MB
-without). Readers (``deploy/mcaplog.py``, Foxglove, the mcap CLI) scan an unindexed log instead of
-seeking; the summary (schemas, channels, statistics) is still written.
+The log is indexed: zstd-compressed chunks (1 MiB, or what arrived in ``CHUNK_MAX_S`` of wall time,
+whichever comes first), a message index after each chunk, and in the summary the chunk indexes,
+schemas, channels, statistics and summary offsets, so seeking readers (Foxglove, the mcap
+library's seeking reader) open it without reading it whole. The mcap writer would keep every
+chunk's index in memory until the end (about 8 KB each with 90 channels: tens of MB over a long
+run); here they are kept in a temporary file instead (:class:`SpilledRecords`) and copied into
+the summary at the end, so the recorder's memory stays flat however long the run (measured in
+docs/logs.md). The file is flushed after every chunk and every step, so a log whose writer was
+killed stays readable up to its last complete chunk (at most about ``CHUNK_MAX_S`` is lost), and
+``scdmpc repair`` rewrites such a log as a complete indexed one.
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, IndexType, Writer
 
-RECORDER_SCHEMA_VERSION = "2"  # 2: StepRecord on P/lab/step, malformed messages recorded
+RECORDER_SCHEMA_VERSION = "3"  # 2: StepRecord on P/lab/step, malformed messages recorded; 3: indexed, no /viz channels
+CHUNK_BYTES = 1024 * 1024
+CHUNK_MAX_S = 1.0  # a chunk is closed at a step's end once it holds this much wall time
 
-SCENE_SCHEMA = {
-    "title": "foxglove.SceneUpdate",
+NETEM_CHANGE_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "scdmpc.NetemChange",
+    "description": "A link change requested with `scdmpc netem` and applied by the lab.",
     "type": "object",
     "properties": {
-        "deletions": {"type": "array", "items": {"type": "object"}},
-        "entities": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-            "frame_id": {"type": "string"}, "id": {"type": "string"},
-            "lifetime": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-            "frame_locked": {"type": "boolean"},
-            "cubes": {"type": "array", "items": {"type": "object"}},
-            "lines": {"type": "array", "items": {"type": "object"}},
-            "texts": {"type": "array", "items": {"type": "object"}}}}},
+        "time_ns": {"type": "integer", "description": "wall time the change was applied [ns since the epoch]"},
+        "target": {"type": "string", "description": "the link or link class changed: wifi, eth, wifi:i, eth:q->j"},
+        "settings": {"type": "object", "description": "the requested settings (delay_ms, jitter_ms, loss, ...)",
+                     "additionalProperties": {"type": ["number", "string", "boolean", "null"]}},
+        "change": {"type": "string", "description": "what changed, as the lab reported it"},
     },
+    "required": ["time_ns", "target", "settings", "change"],
+    "additionalProperties": False,
 }
 
-METRICS_SCHEMA = {
-    "title": "scdmpc.StepMetrics",
-    "type": "object",
-    "properties": {
-        "step": {"type": "integer"}, "sim_time_s": {"type": "number"},
-        "max_computation_time_ms": {"type": "number"}, "sync_rounds": {"type": "integer"},
-        "outer_iterations": {"type": "integer"}, "min_distance_m": {"type": "number"},
-        "path_deviation_m": {"type": "array", "items": {"type": "number"}},
-        "speed_deviation_mps": {"type": "array", "items": {"type": "number"}},
-        "computation_time_ms": {"type": "object"},
-        "deadline_misses": {"type": "integer"}, "fallbacks": {"type": "integer"},
-    },
-}
+JSON_SCHEMAS = {"scdmpc.NetemChange": NETEM_CHANGE_SCHEMA}
+
+
+class _Raw:
+    """Serialized records that write themselves into a record builder as they are."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
+class SpilledRecords:
+    """A stand-in for the mcap writer's list of chunk indexes: each record is serialized to a temporary file
+    when appended and read back, in order, when the writer writes its summary."""
+
+    def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile()  # noqa: SIM115 - closed in close()
+        self._count = 0
+
+    def append(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self._file.write(builder.end())
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[_Raw]:
+        self._file.flush()
+        self._file.seek(0)
+        while piece := self._file.read(1 << 20):
+            yield _Raw(piece)
+        self._file.seek(0, 2)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def indexed_writer(f: Any, library: str) -> tuple[Writer, SpilledRecords]:
+    """The one way this project writes an MCAP file: zstd chunks, every index, chunk indexes spilled to disk."""
+    writer = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+    spilled = SpilledRecords()
+    if not isinstance(getattr(writer, "_Writer__chunk_indices", None), list):
+        raise RuntimeError("mcap.writer.Writer no longer keeps its chunk indexes in __chunk_indices: "
+                           "update lab_sim.recorder.indexed_writer for this mcap version")
+    writer._Writer__chunk_indices = spilled  # type: ignore[attr-defined]
+    writer.start(profile="", library=library)
+    return writer, spilled
 
 
 class McapRecorder:
@@ -63,9 +112,8 @@ class McapRecorder:
     def __init__(self, path: Path, metadata: dict[str, Any]):
         self.path = path
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.NONE,
-                              index_types=IndexType.NONE)
-        self._writer.start(profile="", library="scdmpc-fleet")
+        self._writer, self._spilled = indexed_writer(self._file, "scdmpc-fleet")
+        self._chunk_started = time.monotonic()
         self._lock = threading.Lock()
         self._channels: dict[tuple, int] = {}
         self._schemas: dict[str, int] = {}
@@ -82,9 +130,8 @@ class McapRecorder:
             schema_id = 0
             if schema is not None:
                 if schema not in self._schemas:
-                    body = {"foxglove.SceneUpdate": SCENE_SCHEMA, "scdmpc.StepMetrics": METRICS_SCHEMA}.get(
-                        schema, {"title": schema, "type": "object"})
-                    self._schemas[schema] = self._writer.register_schema(schema, "jsonschema", json.dumps(body).encode())
+                    body = json.dumps(JSON_SCHEMAS[schema]).encode()  # KeyError: a channel without a schema here
+                    self._schemas[schema] = self._writer.register_schema(schema, "jsonschema", body)
                 schema_id = self._schemas[schema]
             meta = {"link": link, "src": src, "dst": dst, **(extra or {})}
             self._channels[key] = self._writer.register_channel(topic, encoding, schema_id, meta)
@@ -115,10 +162,17 @@ class McapRecorder:
                                  sequence=self._seq)
         if self._file.tell() != before:  # a chunk was written: make it durable now
             self._file.flush()
+            self._chunk_started = time.monotonic()
 
     def flush(self) -> None:
+        """End of a step: close the chunk if it holds CHUNK_MAX_S of wall time, and make the file durable."""
         with self._lock:
-            if not self._closed:
+            if self._closed:
+                return
+            if time.monotonic() - self._chunk_started >= CHUNK_MAX_S:
+                self._writer.flush()  # finishes the chunk in progress and flushes the file
+                self._chunk_started = time.monotonic()
+            else:
                 self._file.flush()
 
     def close(self) -> None:
@@ -128,56 +182,5 @@ class McapRecorder:
             self._closed = True
             self._writer.finish()
             self._file.close()
+            self._spilled.close()
 
-
-def scene_update(states: Any, plans: list[Any] | None, log_ns: int, length_m: float, width_m: float) -> dict:
-    """foxglove.SceneUpdate: one cube per vehicle and its plan as a line strip (frame ``lab``)."""
-    import math
-
-    stamp = {"sec": int(log_ns // 1_000_000_000), "nsec": int(log_ns % 1_000_000_000)}
-    entities = []
-    for i, s in enumerate(states):
-        yaw = float(s[2])
-        entity = {
-            "timestamp": stamp, "frame_id": "lab", "id": f"vehicle/{i}", "lifetime": {"sec": 0, "nsec": 0},
-            "frame_locked": False, "metadata": [],
-            "cubes": [{"pose": {"position": {"x": float(s[0]), "y": float(s[1]), "z": 0.04},
-                                "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}},
-                       "size": {"x": length_m, "y": width_m, "z": 0.08},
-                       "color": {"r": 0.2, "g": 0.5, "b": 0.9, "a": 0.9}}],
-            "texts": [{"pose": {"position": {"x": float(s[0]), "y": float(s[1]), "z": 0.15},
-                                "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                       "billboard": True, "font_size": 14.0, "scale_invariant": True,
-                       "color": {"r": 1, "g": 1, "b": 1, "a": 1}, "text": str(i)}],
-            "lines": [], "arrows": [], "spheres": [], "cylinders": [], "models": [], "triangles": [],
-        }
-        if plans is not None and i < len(plans) and plans[i] is not None:
-            entity["lines"] = [{"type": 0, "pose": {"position": {"x": 0, "y": 0, "z": 0},
-                                                     "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                                "thickness": 0.01, "scale_invariant": False,
-                                "points": [{"x": float(p[0]), "y": float(p[1]), "z": 0.01} for p in plans[i]],
-                                "color": {"r": 1.0, "g": 0.6, "b": 0.1, "a": 1.0}, "colors": [], "indices": []}]
-        entities.append(entity)
-    return {"deletions": [], "entities": entities}
-
-
-def step_views(record: Any, metrics: Any, counted: list[Any], plans: list[Any], dt_s: float, length_m: float,
-               width_m: float, log_ns: int) -> tuple[dict, dict]:
-    """The two viewing messages of a finished step: ``/viz/scene`` and ``/viz/metrics`` (see the module docstring).
-
-    record: the step's StepRecord; metrics: the run's RunMetrics after the step; counted: the
-    AgentMetrics that counted; plans: the plans in force (None where a vehicle has none).
-    """
-    import math
-
-    last = metrics.per_step[-1]
-    scene = scene_update(record.end_states, [p[:, :2] if p is not None else None for p in plans], log_ns, length_m, width_m)
-    values = {
-        "step": record.step, "sim_time_s": record.step * dt_s,
-        "max_computation_time_ms": last["compute_ms"], "sync_rounds": last["sync_rounds"],
-        "outer_iterations": last["outer"],
-        "min_distance_m": metrics.min_distance_m if math.isfinite(metrics.min_distance_m) else None,
-        "path_deviation_m": last["path_dev_m"], "speed_deviation_mps": last["speed_dev_mps"],
-        "computation_time_ms": {str(m.sender): m.computation_time_ns * 1e-6 for m in counted},
-        "deadline_misses": metrics.deadline_misses, "fallbacks": metrics.fallbacks}
-    return scene, values

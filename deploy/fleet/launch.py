@@ -37,6 +37,7 @@ from deploy.progress import Progress
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 GRACE_S = 5.0
+DEFAULT_FOXGLOVE_PORT = 8765  # Foxglove's default for a WebSocket connection
 
 
 def child_env(**extra: str) -> dict[str, str]:
@@ -54,8 +55,11 @@ class FleetError(ScdmpcError):
 class Fleet:
     """The processes of one run."""
 
-    def __init__(self, spec: RunSpec, out: Path, quiet: bool = False):
+    def __init__(self, spec: RunSpec, out: Path, quiet: bool = False, foxglove_port: int | None = None):
         self.spec, self.out, self.quiet = spec, out, quiet
+        self.foxglove_port = foxglove_port
+        self.last_step = 0  # the steps the lab reported done
+        self.live: Any = None
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
         self.keys = Keys(spec.run_id)
@@ -174,6 +178,8 @@ class Fleet:
         self.say(f"lab started (pid {self.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
         with open_session(session_config("client", connect=[spec.endpoint])) as session:
             self.wait_alive(session, [keys.lab_alive()], spec.cfg.lab.ready_timeout_s, "lab")
+            if self.foxglove_port is not None:
+                self.start_live_view(session)
             names = self.start_agents()
             tokens = [keys.agent_alive(node) for node in controller_nodes(spec.controller, spec.scenario.n)]
             self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents")
@@ -193,6 +199,18 @@ class Fleet:
                 sub.undeclare()
                 if self.procs["lab"].poll() is None:
                     reliable_put(session, keys.control(), b"stop")
+                if self.live is not None:
+                    self.live.close()
+
+    def start_live_view(self, session: Any) -> None:
+        """The Foxglove live view (:mod:`deploy.foxglove.live`) on 127.0.0.1:``foxglove_port``."""
+        from deploy.foxglove.live import LiveView
+
+        try:
+            self.live = LiveView(self.spec, self.foxglove_port).start(session)
+        except RuntimeError as exc:  # the SDK's error for a port in use or not allowed
+            raise FleetError(f"--foxglove: cannot serve on 127.0.0.1:{self.foxglove_port}: {exc}") from None
+        self.say(f"live view: ws://127.0.0.1:{self.live.port} (Foxglove: Open connection, Foxglove WebSocket)")
 
     def watch(self, deadline: float, timeout_s: float, progress: Progress, kills: list[tuple[int, int]]) -> None:
         """Until the lab ends: check the children, sample memory, show progress, inject the kills."""
@@ -212,6 +230,7 @@ class Fleet:
             if kind != "progress" or not isinstance(info, dict):
                 continue
             lost = info.get("lost") or []
+            self.last_step = int(info.get("step", 0))
             progress(int(info.get("step", 0)), max(int(info.get("total", 1)), 1),
                      f", lost: {', '.join(map(str, lost))}" if lost else "")
             for ident, step in kills:
@@ -222,7 +241,8 @@ class Fleet:
         self.check_children()
 
     def sample_memory(self) -> None:
-        """Resident memory [MB] of every running child: first, last, maximum, and a series (one point a minute)."""
+        """Resident memory [MB] of every running child: first, last, maximum, and a series (one point a minute:
+        wall seconds since start, MB, steps the lab reported done)."""
         for name, p in self.procs.items():
             if p.poll() is not None:
                 continue
@@ -238,7 +258,7 @@ class Fleet:
                     rec["max_mb"] = max(rec["max_mb"], mb)
                     t = round(time.monotonic() - self.t0, 1)
                     if not rec["series"] or t - rec["series"][-1][0] >= 60.0:
-                        rec["series"].append([t, round(mb, 2)])
+                        rec["series"].append([t, round(mb, 2), self.last_step])
 
     def processes(self) -> list[dict[str, Any]]:
         return [{"role": role, "id": ident, "pid": self.procs[name].pid, "exit_status": self.procs[name].returncode}
@@ -259,6 +279,17 @@ def _raise_interrupt(*_: Any) -> None:
     raise KeyboardInterrupt
 
 
+def parse_port(text: str) -> int:
+    """A TCP port 0..65535 (0: any free port)."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 0..65535, got {text!r}")
+    return port
+
+
 def parse_kill(text: str) -> tuple[int, int]:
     """``ID@STEP`` -> (agent id, step)."""
     try:
@@ -268,27 +299,39 @@ def parse_kill(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected AGENT_ID@STEP, e.g. 2@25, got {text!r}") from None
 
 
-def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
-              quiet: bool = False, kills: list[tuple[int, int]] | None = None,
-              on_started: Any = None) -> dict[str, Any]:
-    """Run a fleet to completion and return the summary (also written to out/summary.json).
-
-    kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
-    that step. on_started: called with the :class:`Fleet` once every process is up (tests).
-    """
+def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list[tuple[int, int]],
+                   foxglove_port: int | None) -> None:
+    """One-line errors for launch options that cannot work, before anything starts."""
     n_steps = int(round(cfg.sim.duration_s / cfg.controller.dt_s))
-    for ident, step in kills or []:
+    for ident, step in kills:
         if controller != "scdmpc" or not 0 <= ident < scenario.n:
             raise ConfigError(f"--kill-agent {ident}: expected an agent id 0..{scenario.n - 1} of an scdmpc fleet")
         if not 0 <= step < n_steps:
             raise ConfigError(f"--kill-agent {ident}@{step}: expected a step 0..{n_steps - 1} of this run")
+    if foxglove_port is not None:
+        from deploy.foxglove import sdk
+
+        sdk()  # the optional extra is installed
+
+
+def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
+              quiet: bool = False, kills: list[tuple[int, int]] | None = None,
+              on_started: Any = None, foxglove_port: int | None = None) -> dict[str, Any]:
+    """Run a fleet to completion and return the summary (also written to out/summary.json).
+
+    foxglove_port: serve the live view (:mod:`deploy.foxglove.live`) on this port (0: any free one).
+
+    kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
+    that step. on_started: called with the :class:`Fleet` once every process is up (tests).
+    """
+    _check_options(cfg, scenario, controller, kills or [], foxglove_port)
     out.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
                    cfg=cfg, scenario=scenario, out_dir=out.resolve())
     spec.write(out / "run_spec.json")
     if timeout_s is None:
         timeout_s = 120 + cfg.sim.duration_s * (cfg.lab.time_scale if cfg.lab.clock == "realtime" else 6.0)
-    fleet = Fleet(spec, out, quiet)
+    fleet = Fleet(spec, out, quiet, foxglove_port)
     progress = Progress("fleet", not quiet)
     interrupted = False
     error: str | None = None
@@ -331,5 +374,8 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
                    help="simulated: the lab waits for every agent (default); realtime: wall-clock periods")
     p.add_argument("--time-scale", type=float, default=None, help="real time only: wall s per simulated s (default 1)")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="stop the run after this many wall seconds")
+    p.add_argument("--foxglove", type=parse_port, nargs="?", const=DEFAULT_FOXGLOVE_PORT, default=None, metavar="PORT",
+                   help=f"stream the live view to Foxglove on ws://127.0.0.1:PORT (default port {DEFAULT_FOXGLOVE_PORT}; "
+                        "0: any free port); needs the optional extra foxglove")
     p.add_argument("--kill-agent", dest="kills", type=parse_kill, action="append", default=[], metavar="ID@STEP",
                    help="fault injection: SIGKILL agent ID's process at step STEP (repeatable)")

@@ -9,7 +9,7 @@ from collections import defaultdict
 from datetime import UTC, datetime
 from pathlib import Path
 
-from deploy.logs.reader import LogError, read_log
+from deploy.logs.reader import LogError, chunk_index, read_log
 
 
 def _stamp(ns: int) -> str:
@@ -20,7 +20,13 @@ def describe_log(path: Path) -> str:
     info, msgs = read_log(path, decode=False)
     lines = [f"log:        {path}"]
     if info.truncated:
-        lines.append("state:      TRUNCATED (the writer did not finish; read up to the last complete chunk)")
+        lines.append("state:      TRUNCATED (the writer did not finish; read up to the last complete chunk; "
+                     "`scdmpc repair` makes it a complete indexed log)")
+    index = chunk_index(path)
+    if index is not None:
+        lines.append(f"index:      {index[0]} chunks ({', '.join(sorted(index[1]))}), chunk and message indexes")
+    elif not info.truncated:
+        lines.append("index:      none (seeking readers and Foxglove read it whole; `scdmpc repair` indexes it)")
     if not msgs:
         lines.append("messages:   0")
         return "\n".join(lines)

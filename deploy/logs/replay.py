@@ -1,8 +1,9 @@
 """``scdmpc replay LOG``: republish a recorded run on Zenoh, at the recorded timing.
 
 Every message the lab delivered in the run (link ``eth``, ``wifi`` or ``sim``: state lists, relayed
-protocol messages, commands, metrics, ground truth, step records) and the derived JSON channels
-(``/viz/scene`` becomes ``<prefix>/viz/scene``) are put again on their original keys, or with the
+protocol messages, commands, metrics, ground truth, step records) and the JSON channels (the netem
+changes; a topic outside the run prefix, like an older log's ``/viz/scene``, becomes
+``<prefix>/viz/scene``) are put again on their original keys, or with the
 run prefix ``scdmpc/<run id>`` replaced by ``--prefix``, in log order, each at its recorded
 delivery time relative to the first one, divided by ``--rate``. Dropped messages are not
 replayed (nobody received them). The send stamp attachment keeps the recorded delay: it is set

@@ -25,7 +25,7 @@ import numpy as np
 from agent.controller import Controller
 from agent.factory import make_controller
 from common.errors import ConfigError
-from common.messages import PHASE_ABORT, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import PHASE_ABORT, PHASE_COMMIT, AgentMetrics, Command, PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
 from deploy.logs.reader import LogError, RunLog, open_run_log
 
@@ -194,7 +194,10 @@ class _Rerun:
         if status != "deadline" and status not in ABORT_STATUSES:
             return
         sent = set(self.ours.get(self.current, StepOutputs()).messages)
-        if not {k for k in rec.messages if k[1] != PHASE_ABORT} <= sent:
+        # what the agent sends when it gives up (the paper variant's abort notice, the committed variant's
+        # commit of its kept plan) comes from the event itself, not before it
+        given_up = (PHASE_ABORT, PHASE_COMMIT) if status == "deadline" else (PHASE_ABORT,)
+        if not {k for k in rec.messages if k[1] not in given_up} <= sent:
             return
         # a step that ended on its deadline began with deadline 0: it has passed
         self.collect(self.ctrl.advance(now_ns=1) if status == "deadline" else self.ctrl.abort_step(status))

@@ -39,7 +39,8 @@ from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay"), help="what to measure")
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory"),
+                   help="what to measure")
     p.add_argument("--vehicles", type=int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
     p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
@@ -52,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
     p.add_argument("--log", type=Path, default=None, help="replay: the run.mcap to play")
     p.add_argument("--rates", default="1,10", help="replay: playback rates (default 1,10)")
+    p.add_argument("--out", type=Path, default=None, help="lab-memory: the run's output directory (default: a temporary one)")
 
 
 def _pin(cores: int) -> str:
@@ -313,9 +315,38 @@ def bench_replay(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def bench_lab_memory(args: argparse.Namespace) -> list[dict]:
+    """A long simulated-clock fleet run (default 8 vehicles, 2 simulated hours, no stop at the formation): the
+    lab's resident memory one point a wall minute, and its growth after the first 10 simulated minutes."""
+    import tempfile
+
+    from common.scenario import formation
+    from deploy.fleet.launch import run_fleet
+
+    n = (args.vehicles or [8])[0]
+    duration = args.duration or 7200.0
+    cfg = load_config(args.config, [*args.overrides, f"sim.duration_s={duration}", "sim.stop_at_formation=false",
+                                    "lab.clock=simulated"])
+    out = args.out or Path(tempfile.mkdtemp(prefix="scdmpc-lab-memory-"))
+    summary = run_fleet(cfg, formation(n, args.seeds[0], cfg), "scdmpc", out, timeout_s=duration * 10, quiet=False)
+    series = summary["memory_mb"]["lab"]["series"]
+    ten_min = int(600 / cfg.controller.dt_s)
+    after = [p for p in series if p[2] >= ten_min]
+    rows = [{"wall_min": round(t / 60, 1), "sim_min": round(step * cfg.controller.dt_s / 60, 1), "lab_rss_mb": mb}
+            for t, mb, step in series]
+    if after:
+        lo, hi = after[0][1], max(p[1] for p in after)
+        rows.append({"wall_min": "after 10 sim min", "sim_min": f"{after[0][2] * cfg.controller.dt_s / 60:.1f}-"
+                     f"{after[-1][2] * cfg.controller.dt_s / 60:.1f}", "lab_rss_mb": f"{lo:.1f} -> max {hi:.1f} "
+                     f"(+{100 * (hi - lo) / lo:.1f} %)"})
+    rows.append({"wall_min": "log", "sim_min": round(summary["steps"] * cfg.controller.dt_s / 60, 1),
+                 "lab_rss_mb": f"{(out / 'run.mcap').stat().st_size / 1e6:.0f} MB, {summary['recorded_messages']} messages"})
+    return rows
+
+
 def main(args: argparse.Namespace) -> int:
     # the relay bench measures other processes (which would inherit the pinning)
-    if args.kind in ("relay", "replay"):  # it measures other processes (which would inherit the pinning)
+    if args.kind in ("relay", "replay", "lab-memory"):  # it measures other processes (which would inherit the pinning)
         pinned = "not pinned (other processes measured)"
     elif args.kind == "matrix":  # one worker process per core; timings are noisy, decisions are not
         pinned = f"{args.cores} worker process(es)"
@@ -323,7 +354,7 @@ def main(args: argparse.Namespace) -> int:
         pinned = _pin(args.cores)
     t0 = time.monotonic()
     kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
-             "replay": bench_replay}
+             "replay": bench_replay, "lab-memory": bench_lab_memory}
     rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import SeekingReader
 
 from agent.committed import interaction_radii_m
 from common import codec
@@ -71,9 +72,19 @@ def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path)
             assert m.log_ns >= m.publish_ns
     eth = [m for m in msgs if m.link == "eth"]
     assert len(eth) == summary["network"]["messages_relayed"] > 0
-    assert any(m.topic == "/viz/scene" and m.encoding == "json" for m in msgs)
-    scene = next(m for m in msgs if m.topic == "/viz/scene").json()
-    assert len(scene["entities"]) == 3 and scene["entities"][0]["cubes"]
+    # indexed: the seeking reader finds every message through the chunk and message indexes, and a
+    # time window read through the index holds exactly the messages logged in it
+    with open(out / "run.mcap", "rb") as f:
+        reader = SeekingReader(f)
+        index = reader.get_summary()
+        assert index.chunk_indexes and all(c.message_index_offsets for c in index.chunk_indexes)
+        assert {c.compression for c in index.chunk_indexes} == {"zstd"}
+        seeking = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=True)]
+        assert len(seeking) == len(msgs) == index.statistics.message_count
+        assert sorted(seeking) == sorted((m.topic, m.log_ns, m.data) for m in msgs)
+        lo, hi = msgs[len(msgs) // 3].log_ns, msgs[2 * len(msgs) // 3].log_ns
+        window = list(reader.iter_messages(starting_at=lo, ending_before=hi))
+        assert len(window) == sum(lo <= m.log_ns < hi for m in msgs) > 0
 
     # scoping: every relayed commit went between two vehicles within the sending radius in that step
     truth = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/truth")}
@@ -220,8 +231,7 @@ def test_log_stays_readable_when_the_lab_is_killed(tmp_path):
     t = threading.Thread(target=go)
     t.start()
     deadline = time.monotonic() + 60
-    while (not started or not (out / "run.mcap").exists() or (out / "run.mcap").stat().st_size < 800_000) \
-            and time.monotonic() < deadline:
+    while (not started or started["f"].last_step < 40) and time.monotonic() < deadline:  # the lab's progress
         time.sleep(0.05)
     fleet = started["f"]
     lab = fleet.procs["lab"]

@@ -22,7 +22,8 @@ def log(tmp_path_factory):
 def test_info_lists_channels_links_and_the_run(log, capsys):
     assert main(["info", str(log)]) == 0
     text = capsys.readouterr().out
-    for word in ("duration:", "controller scdmpc", "3 vehicles", "link=eth", "link=wifi", "/viz/scene"):
+    for word in ("duration:", "controller scdmpc", "3 vehicles", "link=eth", "link=wifi", "/lab/step",
+                 "chunk and message indexes"):
         assert word in text
 
 

@@ -314,21 +314,3 @@ def test_a_message_of_a_newer_schema_is_skipped_with_a_note(tmp_path, capsys):
     assert main(["report", str(tmp_path / "h.mcap"), "--out", str(tmp_path / "o"), "--no-figures"]) == 0
     err = capsys.readouterr().err
     assert "1 messages of another message schema" in err and "schema version 2" in err
-
-
-def test_the_foxglove_layout_shows_channels_the_log_has(simulated_run):
-    out, _ = simulated_run
-    layout = json.loads((PROJECT / "deploy" / "foxglove" / "scdmpc-layout.json").read_text())
-    info, msgs = read_log(out / "run.mcap")
-    topics = {m.topic for m in msgs}
-    metrics = next(m for m in msgs if m.topic == "/viz/metrics").json()
-    panels = layout["configById"]
-    assert set(panels["3D!scene"]["topics"]) <= topics
-    for panel in panels.values():
-        for path in panel.get("paths", []):
-            topic, _, field = path["value"].partition(".")
-            assert topic in topics, path
-            assert field.split("[")[0] in metrics, path
-    def leaves(node):
-        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
-    assert set(leaves(layout["layout"])) == set(panels)
