@@ -24,7 +24,7 @@ from typing import Any
 from agent.controller import Controller, answer_deadline_ns
 from agent.factory import make_controller
 from common import codec
-from common.errors import CodecError, ConfigError
+from common.errors import CodecError, ConfigError, ScdmpcError
 from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
@@ -39,7 +39,7 @@ class AgentShell:
         self.spec, self.cfg = spec, spec.cfg
         self.keys = Keys(spec.run_id)
         self.node = node
-        self.inbox = Inbox(self.cfg.lab.agent_inbox_capacity)
+        self.inbox = Inbox.for_config(self.cfg.lab.agent_inbox_capacity, self.cfg.lab)
         self.malformed = 0
         self.stop = False
         self.parent_pid = os.getppid()
@@ -74,7 +74,8 @@ class AgentShell:
                 for sub in [state_sub, alive_sub, *self.link_subs.values()]:
                     with contextlib.suppress(Exception):
                         sub.undeclare()
-        self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.inbox.overflows})")
+        self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.inbox.overflows}, "
+                  f"oversized messages dropped: {self.inbox.oversized})")
         return 0
 
     # -- main loop ----------------------------------------------------------------------------------
@@ -115,7 +116,8 @@ class AgentShell:
                 raise CodecError(f"state list of shape {msg.states.shape}, expected ({self.spec.scenario.n}, 5)")
         except CodecError as exc:
             self.malformed += 1
-            self._say(f"dropped a malformed state list on {key}: {exc}")
+            if self.malformed <= 3:
+                self._say(f"dropped a malformed state list on {key}: {exc}")
             return
         status = self.core.status()
         if msg.step <= status.step:
@@ -220,5 +222,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    return shell.run()
+    try:
+        return shell.run()
+    except ScdmpcError as exc:  # the session could not be opened
+        print(f"agent: error: {exc}", file=sys.stderr)
+        return 2
 

@@ -264,6 +264,10 @@ class LabConfig:
                              lo=100, hi=10_000_000)
     agent_inbox_capacity: int = _f(5000, "messages", "each agent process's inbox; samples beyond it are dropped and counted",
                                    lo=100, hi=10_000_000)
+    inbox_max_mb: float = _f(64.0, "MB", "bytes a process's inbox may hold (lab and each agent); samples beyond are "
+                             "dropped and counted (inbox_full)", lo=1.0, hi=4096.0)
+    max_message_kb: float = _f(1024.0, "kB", "largest message a process takes; larger ones are dropped unread and "
+                               "counted (oversized)", lo=16.0, hi=65536.0)
 
 
 @dataclass(frozen=True)

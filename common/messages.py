@@ -139,7 +139,8 @@ class StepRecord:
     force (a vehicle without one: its start state repeated); counted: the senders whose
     AgentMetrics of this step counted (-1 the central controller); deadline_missed: real time, an
     answer came late; inbox_full: messages the lab could not take so far (cumulative); lost: the
-    agents whose liveliness token has gone (-1 the central controller).
+    agents whose liveliness token has gone (-1 the central controller); oversized: messages the lab
+    dropped unread for their size so far (cumulative).
     """
 
     sender: str
@@ -153,6 +154,7 @@ class StepRecord:
     deadline_missed: bool
     inbox_full: int
     lost: tuple[int, ...] = field(default_factory=tuple)
+    oversized: int = 0
     round: int = 0
     schema: int = SCHEMA_VERSION
 

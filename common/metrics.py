@@ -55,6 +55,8 @@ class RunMetrics:
     stuck: np.ndarray = field(init=False)  # (N,) bool: in a deadlock now
     ever_stuck: np.ndarray = field(init=False)  # (N,) bool
     deadlock_time_s: float = 0.0
+    agent_rejoins: int = 0  # agents re-admitted after they were lost (step records' ``lost`` shrank)
+    _lost_before: set[int] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         self.refs = FleetReferences(self.paths, self.cfg.vehicle.max_speed_mps)
@@ -76,6 +78,8 @@ class RunMetrics:
         dt_s = self.cfg.controller.dt_s
         self.record_step(rec.step, rec.step * dt_s, rec.states, list(rec.substates), list(rec.plans), counted,
                          step_compute_ms, deadline_missed=rec.deadline_missed)
+        self.agent_rejoins += len(self._lost_before - set(rec.lost))
+        self._lost_before = set(rec.lost)
         lost = set(range(self.scenario.n)) if -1 in rec.lost else set(rec.lost)
         self.check_deadlocks(rec.states, controlled=np.array([j not in lost for j in range(self.scenario.n)]))
         return self.check_formation((rec.step + 1) * dt_s, rec.end_states)
@@ -185,4 +189,5 @@ class RunMetrics:
             "solver_failures": self.solver_failures,
             "deadlocks": int(self.ever_stuck.sum()),
             "deadlock_time_s": round(self.deadlock_time_s, 9),
+            "agent_rejoins": self.agent_rejoins,
         }

@@ -12,11 +12,14 @@ import json
 import queue
 import socket
 import struct
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import zenoh
+
+from common.errors import ScdmpcError
 
 STAMP = struct.Struct("<q")  # attachment: send time [ns, wall clock]
 
@@ -38,8 +41,14 @@ def session_config(mode: str, listen: list[str] | None = None, connect: list[str
 
 @contextlib.contextmanager
 def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
-    """Open a session and close it on every exit path (an open session can hang the interpreter)."""
-    session = zenoh.open(cfg)
+    """Open a session and close it on every exit path (an open session can hang the interpreter); a session
+    that cannot be opened (a bad or taken endpoint) is a one-line :class:`ScdmpcError`."""
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        where = ", ".join(f"{k} {v}" for k, v in (("listen", cfg.get_json("listen/endpoints")),
+                                                   ("connect", cfg.get_json("connect/endpoints"))) if v != "[]")
+        raise ScdmpcError(f"cannot open a Zenoh session ({where}): {str(exc).split(' at /')[0]}") from None
     try:
         yield session
     finally:
@@ -86,28 +95,52 @@ def reliable_put(session: zenoh.Session, key: str, payload: bytes) -> None:
 class Inbox:
     """The bounded queue that Zenoh callbacks fill (never blocking, never calling Zenoh); one thread drains it.
 
-    Each item is (kind, key, payload bytes, send stamp or None, receive time [ns], sample kind);
-    a sample that does not fit is dropped and counted in :attr:`overflows`.
+    Each item is (kind, key, payload bytes, send stamp or None, receive time [ns], sample kind). Bounded
+    in count and in bytes: a sample that does not fit is dropped and counted in :attr:`overflows`; one
+    larger than ``max_message_bytes`` is dropped unread and counted in :attr:`oversized`.
     """
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, max_bytes: int = 64 << 20, max_message_bytes: int = 1 << 20):
         self._queue: queue.Queue = queue.Queue(maxsize=capacity)
+        self.max_bytes, self.max_message_bytes = max_bytes, max_message_bytes
         self.overflows = 0
+        self.oversized = 0
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def for_config(capacity: int, lab: Any) -> Inbox:
+        """An inbox of ``capacity`` samples with the byte limits of the ``[lab]`` config."""
+        return Inbox(capacity, int(lab.inbox_max_mb * 1e6), int(lab.max_message_kb * 1e3))
 
     def handler(self, kind: str) -> Any:
         """A Zenoh callback that files samples under ``kind``."""
         return lambda sample: self.put(kind, sample)
 
     def put(self, kind: str, sample: Any) -> None:
+        size = len(sample.payload)
+        if size > self.max_message_bytes:
+            self.oversized += 1
+            return
+        with self._lock:
+            if self._bytes + size > self.max_bytes:
+                self.overflows += 1
+                return
+            self._bytes += size
         try:
             self._queue.put_nowait((kind, str(sample.key_expr), sample.payload.to_bytes(), read_stamp(sample),
                                     time.time_ns(), str(sample.kind)))
         except queue.Full:
+            with self._lock:
+                self._bytes -= size
             self.overflows += 1
 
     def get(self, timeout_s: float) -> tuple | None:
         """The next item, or None after ``timeout_s``."""
         try:
-            return self._queue.get(timeout=max(timeout_s, 0.0))
+            item = self._queue.get(timeout=max(timeout_s, 0.0))
         except queue.Empty:
             return None
+        with self._lock:
+            self._bytes -= len(item[2])
+        return item

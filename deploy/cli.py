@@ -16,6 +16,7 @@ from common.config import Config, describe, load_config
 from common.errors import ConfigError, ScdmpcError
 from common.families import GENERATORS, family_scenario
 from common.files import write_json_atomic
+from common.runspec import claim_run_dir
 from common.scenario import Scenario, formation, load_scenario
 from deploy.args import (
     EXIT_BAD_INPUT,
@@ -50,6 +51,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eth-jitter", type=float, default=None, metavar="MS", help="Ethernet delay standard deviation [ms]")
     p.add_argument("--loss", type=float, default=None, metavar="P", help="loss probability of every WiFi and Ethernet link")
     p.add_argument("--out", type=Path, required=True, help="output directory (created; summary.json goes here)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run an existing --out holds (default: refuse such a folder)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -76,6 +79,7 @@ def prepare_run(args: argparse.Namespace) -> tuple[Config, Scenario]:
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"--out {args.out} exists and is not a directory")
     check_writable(args.out)
+    claim_run_dir(args.out, args.overwrite)
     return cfg, scenario
 
 
@@ -146,7 +150,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     args.overrides = [*launch_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
     summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills,
-                        foxglove_port=args.foxglove)
+                        foxglove_port=args.foxglove, overwrite=args.overwrite)
     if not args.quiet:
         print_result(summary)
         net = summary["network"]

@@ -7,7 +7,7 @@ import signal
 import sys
 from typing import Any
 
-from common.errors import ConfigError
+from common.errors import ConfigError, ScdmpcError
 from common.files import write_json_atomic
 from common.runspec import RunSpec
 from lab_sim.process import LabProcess
@@ -34,7 +34,11 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    summary = lab.run()
+    try:
+        summary = lab.run()
+    except ScdmpcError as exc:  # the router could not be opened
+        print(f"lab_sim: error: {exc}", file=sys.stderr)
+        return 2
     write_json_atomic(spec.out_dir / "lab_summary.json", summary)
     lab.say(f"done: {summary['steps']} steps, reached {summary['reached_formation']}")
     return 0

@@ -101,7 +101,7 @@ def run_realtime(lab: Any) -> None:
 def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool) -> bool:
     """Record the current step (log, viewers, progress); True when the run is over."""
     core = lab.core
-    done = core.finish_step(substates, deadline_missed, lab.inbox.overflows)
+    done = core.finish_step(substates, deadline_missed, lab.inbox.overflows, oversized=lab.inbox.oversized)
     record, now = done.record, time.time_ns()
     payload = codec.encode(record)
     lab.recorder.write(lab.keys.step_record(), payload, link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)

@@ -167,9 +167,18 @@ class LabCore:
         """``node`` if it is one of this run's controllers, else None."""
         return node if node in self.nodes else None
 
-    def agent_up(self, node: Node) -> None:
+    def agent_up(self, node: Node) -> bool:
+        """Agent ``node``'s liveliness token is there. True if it was lost and is re-admitted now: from the next
+        step it gets the state list again and its vehicle takes commands again (a frozen process that resumed,
+        a session that came back after its lease, a restarted agent process)."""
         self.alive.add(node)
         self.ever_alive.add(node)
+        if node not in self.lost:
+            return False
+        self.lost.discard(node)
+        for j in self.vehicles_of(node):
+            self.plant.release(j)
+        return True
 
     def agent_lost(self, node: Node) -> bool:
         """Agent ``node`` is gone: its vehicle(s) brake now. True if it was alive until now."""
@@ -242,7 +251,7 @@ class LabCore:
         return not self.missing(step)
 
     def finish_step(self, substates: list[np.ndarray], deadline_missed: bool = False, inbox_full: int = 0,
-                    step_compute_ms: float | None = None) -> FinishedStep:
+                    step_compute_ms: float | None = None, oversized: int = 0) -> FinishedStep:
         """Step ``self.step`` is over (the plant ran ``substates``): account it (see :class:`FinishedStep`)."""
         step, before = self.step, self._step_states
         counted = sorted(self._metrics.pop(step, {}).items())
@@ -253,7 +262,7 @@ class LabCore:
                             substates=np.array(substates).reshape(len(substates), self.n, 5),
                             end_states=self.plant.states.copy(), plans=np.array(plans),
                             counted=tuple(int(node.wire) for node, _ in counted), deadline_missed=bool(deadline_missed),
-                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost)))
+                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost)), oversized=oversized)
         reached = self.metrics.record(record, agent_metrics, step_compute_ms)
         for book in (self._commands, self._metrics):
             for k in [k for k in book if k <= step]:

@@ -120,14 +120,26 @@ class DelayHistogram:
         return {"count": self.n, "p50": self.percentile(50), "p99": self.percentile(99), "mean": mean, "std": std}
 
 
+MALFORMED_KEYS = 32  # keys counted by name in messages_malformed
+OTHER_KEYS = "(other keys)"
+
+
 @dataclass
 class NetStats:
     """Counters and measured delays (delivery - send) per link kind; fixed memory."""
 
     relayed: int = 0
-    dropped: dict[str, int] = field(default_factory=lambda: {"eth": 0, "wifi": 0, "unmatched": 0, "inbox_full": 0})
-    malformed: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=lambda: {"eth": 0, "wifi": 0, "unmatched": 0, "inbox_full": 0,
+                                                             "oversized": 0})
+    malformed: dict[str, int] = field(default_factory=dict)  # per key, the first MALFORMED_KEYS keys; then OTHER_KEYS
     delays: dict[str, DelayHistogram] = field(default_factory=lambda: {"eth": DelayHistogram(), "wifi": DelayHistogram()})
+
+    def count_malformed(self, key: str) -> int:
+        """Count a malformed message on ``key`` (a key beyond the first MALFORMED_KEYS counts under OTHER_KEYS, so a
+        flood of distinct keys cannot grow the table); returns the count of its entry."""
+        entry = key if key in self.malformed or len(self.malformed) < MALFORMED_KEYS else OTHER_KEYS
+        self.malformed[entry] = self.malformed.get(entry, 0) + 1
+        return self.malformed[entry]
 
     def delay(self, kind: str, ms: float) -> None:
         self.delays[kind].add(ms)

@@ -39,6 +39,10 @@ class Plant:
         self.emergency[j] = True
         self.commands[j] = None
 
+    def release(self, j: int) -> None:
+        """Vehicle j takes commands again (its agent is back); until one arrives it keeps braking."""
+        self.emergency[j] = False
+
     @property
     def n(self) -> int:
         return len(self.states)

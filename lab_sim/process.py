@@ -41,8 +41,10 @@ from common.transport import STAMP, Inbox, open_session, reliable_publisher, ses
 from lab_sim import clock
 from lab_sim.core import CommandDelivery, Delivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery, lab_summary
 from lab_sim.netem import NetemService
-from lab_sim.network import NetworkModel
+from lab_sim.network import MALFORMED_KEYS, NetworkModel
 from lab_sim.recorder import McapRecorder
+
+MALFORMED_RECORD_BYTES = 256  # of a malformed payload, recorded (the log grows at most this much per message)
 
 
 class LabProcess:
@@ -53,7 +55,7 @@ class LabProcess:
         self.keys = Keys(spec.run_id)
         self.core = LabCore(self.cfg, spec.scenario, spec.controller, keep_steps=False)
         self.relay = Relay(NetworkModel(self.cfg.network))
-        self.inbox = Inbox(self.cfg.lab.inbox_capacity)
+        self.inbox = Inbox.for_config(self.cfg.lab.inbox_capacity, self.cfg.lab)
         self.events: list[tuple[int, int, Delivery]] = []  # (due wall ns, seq, delivery) heap
         self._seq = itertools.count()
         self.started = threading.Event()
@@ -74,9 +76,11 @@ class LabProcess:
     def run(self) -> dict[str, Any]:
         meta = {"config": self.cfg.to_dict(), "scenario": self.spec.scenario.to_dict(), "run_id": self.spec.run_id,
                 "controller": self.spec.controller, "clock": self.cfg.lab.clock, "time_scale": self.cfg.lab.time_scale}
-        self.recorder = McapRecorder(self.spec.out_dir / "run.mcap", meta)
+        self.recorder: McapRecorder | None = None
         try:
             with open_session(session_config("router", listen=[self.listen])) as session:
+                # the log is opened once the router is up: a lab that cannot start leaves any file there alone
+                self.recorder = McapRecorder(self.spec.out_dir / "run.mcap", meta)
                 self.session = session
                 k = self.keys
                 subs = [session.declare_subscriber(key, self.inbox.handler(kind)) for kind, key in
@@ -96,8 +100,10 @@ class LabProcess:
                         with contextlib.suppress(Exception):
                             sub.undeclare()
         finally:
-            self.recorder.close()
+            if self.recorder is not None:
+                self.recorder.close()
         self.relay.stats.dropped["inbox_full"] = self.inbox.overflows
+        self.relay.stats.dropped["oversized"] = self.inbox.oversized
         return lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
                            time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
                            network=self.relay.network.cfg, recorded_messages=self.recorder.messages)
@@ -135,8 +141,8 @@ class LabProcess:
             if node is not None and "DELETE" in sample_kind:
                 if self.core.agent_lost(node):
                     self.say(f"agent {node.name} is gone (liveliness token lost) at step {self.core.step}; its vehicle brakes")
-            elif node is not None:
-                self.core.agent_up(node)
+            elif node is not None and self.core.agent_up(node):
+                self.say(f"agent {node.name} is back (liveliness token) at step {self.core.step}; re-admitted")
         elif kind == "control":
             text = payload.decode(errors="replace").strip()
             if text == "start":
@@ -185,12 +191,17 @@ class LabProcess:
         self.recorder.write(key, payload, link="sim", src=node.path, dst="lab", publish_ns=sent, log_ns=recv)  # type: ignore[union-attr]
 
     def malformed(self, key: str, why: str, payload: bytes, sent: int, recv: int) -> None:
-        """Count and record (link ``dropped``, kind ``malformed``) a message that failed validation."""
-        counts = self.relay.stats.malformed
-        counts[key] = counts.get(key, 0) + 1
-        self.recorder.write(key, payload, link="dropped", kind="malformed", src="?", dst="lab", publish_ns=sent, log_ns=recv)
-        if counts[key] <= 3:
+        """Count and record (link ``dropped``, kind ``malformed``; the payload's first MALFORMED_RECORD_BYTES) a
+        message that failed validation; the first three per key are logged, up to MALFORMED_KEYS keys."""
+        stats = self.relay.stats
+        named = key in stats.malformed or len(stats.malformed) < MALFORMED_KEYS
+        count = stats.count_malformed(key)
+        self.recorder.write(key, payload[:MALFORMED_RECORD_BYTES], link="dropped", kind="malformed", src="?", dst="lab",
+                            publish_ns=sent, log_ns=recv)
+        if named and count <= 3:
             self.say(f"dropped a malformed message on {key}: {why}")
+        elif not named and count == 1:
+            self.say(f"malformed messages on more than {MALFORMED_KEYS} keys: the others are counted together, not logged")
 
     # -- deliveries -----------------------------------------------------------------------------------------
     def schedule(self, events: list[Delivery | Dropped], now_ns: int) -> None:

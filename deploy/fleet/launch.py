@@ -30,7 +30,7 @@ from common.errors import ConfigError, ScdmpcError
 from common.files import write_json_atomic
 from common.keys import Keys
 from common.nodes import CENTRAL, controller_nodes
-from common.runspec import RunSpec
+from common.runspec import RunSpec, claim_run_dir
 from common.scenario import Scenario
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
 from deploy.progress import Progress
@@ -316,15 +316,17 @@ def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list
 
 def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
               quiet: bool = False, kills: list[tuple[int, int]] | None = None,
-              on_started: Any = None, foxglove_port: int | None = None) -> dict[str, Any]:
+              on_started: Any = None, foxglove_port: int | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Run a fleet to completion and return the summary (also written to out/summary.json).
 
     foxglove_port: serve the live view (:mod:`deploy.foxglove.live`) on this port (0: any free one).
+    overwrite: replace the run ``out`` holds (default: refuse such a folder, :func:`common.runspec.claim_run_dir`).
 
     kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
     that step. on_started: called with the :class:`Fleet` once every process is up (tests).
     """
     _check_options(cfg, scenario, controller, kills or [], foxglove_port)
+    claim_run_dir(out, overwrite)  # never read another run's lab summary, never mix two runs' files
     out.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
                    cfg=cfg, scenario=scenario, out_dir=out.resolve())

@@ -37,7 +37,7 @@ def layout(n: int | None = None, area_m: tuple[float, float] = (4.0, 4.0), cmpc:
                             "position": [w / 2, h / 2, 0], "rotation": [0, 0, 0], "order": 1}},
     }
     vehicles = range(n) if n is not None else range(0)
-    agents = ([-1] if cmpc else list(vehicles))
+    agents = [] if cmpc else list(vehicles)  # a central controller is the slowest one
     compute = [(f"{METRICS}.max_computation_time_ms", "slowest")]
     compute += [(f"{AGENTS}.agents[:]{{id=={i}}}.computation_time_ms", f"agent {i}") for i in agents]
     panels = {

@@ -67,22 +67,7 @@ def recompute(log: RunLog) -> Recomputed:
     notes = list(log.notes)
     for m in log.messages:
         link = m.link
-        if link in ("eth", "wifi"):
-            delay_ms = (m.log_ns - m.publish_ns) / 1e6
-            stats.delay(link, delay_ms)
-            if link == "eth":
-                stats.relayed += 1
-                ends = keys.link_ends(m.topic)
-                name = eth_link(*ends) if ends else m.topic
-            else:
-                name = _wifi_link_of(m.metadata)
-            link_delays[name].append(delay_ms)
-        elif link == "dropped":
-            kind = m.metadata.get("kind", "?")
-            if kind == "malformed":
-                stats.malformed[m.topic] = stats.malformed.get(m.topic, 0) + 1
-            else:
-                stats.dropped[kind] = stats.dropped.get(kind, 0) + 1
+        _account_network(m, keys, stats, link_delays)
         if m.topic == keys.netem() and m.encoding == "json":
             change = m.json()
             try:
@@ -105,6 +90,7 @@ def recompute(log: RunLog) -> Recomputed:
         raise LogError(f"{log.path}: the log holds no step records (recorder schema {RECORDER_SCHEMA_VERSION} writes "
                        f"one per step on {step_topic}); was it cut before the first step ended?")
     stats.dropped["inbox_full"] = records[-1].inbox_full
+    stats.dropped["oversized"] = records[-1].oversized
     summary = lab_summary(metrics, log.scenario.seed, clock=log.clock, time_scale=log.time_scale,
                           lost=[Node.from_wire(x) for x in records[-1].lost], stats=stats, network=network.cfg,
                           recorded_messages=len(log.messages))
@@ -113,6 +99,26 @@ def recompute(log: RunLog) -> Recomputed:
         notes.append(f"summary of steps 0..{records[-1].step} (the last complete step record); recorded_messages "
                      f"counts the messages up to the cut")
     return Recomputed(summary, metrics, records, counted, dict(link_delays), notes)
+
+
+def _account_network(m: Any, keys: Any, stats: NetStats, link_delays: dict[str, list[float]]) -> None:
+    """A recorded message in the network statistics, as the lab counted it: delays per link, drops, malformed."""
+    if m.link in ("eth", "wifi"):
+        delay_ms = (m.log_ns - m.publish_ns) / 1e6
+        stats.delay(m.link, delay_ms)
+        if m.link == "eth":
+            stats.relayed += 1
+            ends = keys.link_ends(m.topic)
+            name = eth_link(*ends) if ends else m.topic
+        else:
+            name = _wifi_link_of(m.metadata)
+        link_delays[name].append(delay_ms)
+    elif m.link == "dropped":
+        kind = m.metadata.get("kind", "?")
+        if kind == "malformed":
+            stats.count_malformed(m.topic)
+        else:
+            stats.dropped[kind] = stats.dropped.get(kind, 0) + 1
 
 
 def _wifi_link_of(meta: dict[str, str]) -> str:

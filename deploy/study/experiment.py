@@ -180,7 +180,7 @@ def run_command(spec: ExperimentSpec, run: RunParams, out: Path) -> list[str]:
     """The child command line of one run."""
     cmd = [sys.executable, "-m", "deploy.cli", "sim" if spec.runtime == "inprocess" else "launch",
            "--controller", run.controller, "--vehicles", str(run.vehicles), "--seed", str(run.seed),
-           "--out", str(out), "--quiet"]
+           "--out", str(out), "--overwrite", "--quiet"]  # a resumed run replaces its unfinished attempt
     if spec.scenario_family is not None:
         cmd += ["--scenario-family", spec.scenario_family]
     if spec.duration_s is not None:

@@ -140,3 +140,45 @@ def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys, command)
     assert main([command, "--vehicles", "2", "--out", "/proc/scdmpc-no/such", "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot write there" in err
+
+
+@pytest.mark.parametrize("command", ["sim", "launch"])
+def test_an_out_that_holds_another_run_is_refused_or_replaced(tmp_path, capsys, command):
+    """Issue 16, item 3: a folder of an earlier run is refused (naming the run) and nothing in it changes;
+    with --overwrite that run's files, agent logs included, are replaced, other files stay."""
+    out = tmp_path / "out"
+    (out / "logs").mkdir(parents=True)
+    (out / "run_spec.json").write_text(json.dumps({"run_id": "runold"}))
+    (out / "lab_summary.json").write_text('{"vehicles": 4, "seed": 1, "reached_formation": true}')
+    (out / "logs" / "agent-3.log").write_text("an earlier run's agent 3\n")
+    (out / "notes.txt").write_text("mine\n")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main([command, "--vehicles", "2", "--duration", "2", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds another run (run runold)" in err and "--overwrite" in err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert main([command, "--vehicles", "2", "--duration", "2", "--out", str(out), "--quiet", "--overwrite"]) in (0, 1)
+    assert (out / "notes.txt").read_text() == "mine\n" and not (out / "logs" / "agent-3.log").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["vehicles"] == 2 and summary["steps"] == 10
+
+
+def test_a_lab_that_cannot_open_its_router_leaves_the_folder_alone(tmp_path):
+    """Issue 16, items 3 and 6: a bad endpoint or run id in the run spec is one line (exit 2), and an existing log
+    is not truncated."""
+    from common.config import build_config
+    from common.runspec import RunSpec
+    from common.scenario import formation
+
+    cfg = build_config({}, [])
+    (tmp_path / "run.mcap").write_bytes(b"an earlier log")
+    for endpoint, run_id in (("tcp/999.1.1.1:1", "run1"), ("tcp/127.0.0.1:99999", "run1"), ("tcp/127.0.0.1:5", "bad id!")):
+        spec = RunSpec(run_id, endpoint, "scdmpc", cfg, formation(2, 1, cfg), tmp_path)
+        (tmp_path / "run_spec.json").write_text(spec.to_json())
+        for module in ("lab_sim", "agent"):
+            extra = ["--id", "0"] if module == "agent" else []
+            proc = subprocess.run([sys.executable, "-m", module, "--spec", str(tmp_path / "run_spec.json"), *extra],
+                                  capture_output=True, text=True, timeout=60)
+            assert proc.returncode == 2, (module, endpoint, proc.stderr)
+            assert len(proc.stderr.strip().splitlines()) == 1 and "error" in proc.stderr, proc.stderr
+    assert (tmp_path / "run.mcap").read_bytes() == b"an earlier log"

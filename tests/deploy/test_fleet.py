@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import threading
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ from common.keys import Keys
 from common.messages import VehicleStates
 from common.runspec import RunSpec
 from common.scenario import formation
-from common.transport import open_session, session_config
+from common.transport import open_session, reliable_put, session_config
 from deploy.cli import main as cli_main
 from deploy.fleet.launch import run_fleet
 from deploy.inprocess import simulate
@@ -245,3 +246,83 @@ def test_log_stays_readable_when_the_lab_is_killed(tmp_path):
     info, msgs = read_log(out / "run.mcap")
     assert info.truncated and len(msgs) > 100
     assert any(m.topic.endswith("/lab/truth") for m in msgs)
+
+
+def test_an_agent_frozen_past_its_lease_rejoins(tmp_path):
+    """SIGSTOP an agent until the lab has lost it (liveliness lease), then SIGCONT: the lab re-admits it, its
+    vehicle takes commands again, and the run ends with nobody lost (issue 16, item 1)."""
+    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=30"])
+    out = tmp_path / "fleet"
+    started: dict = {}
+    result: dict = {}
+
+    def go() -> None:
+        result["summary"] = run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True,
+                                      on_started=lambda f: started.update(f=f))
+
+    t = threading.Thread(target=go)
+    t.start()
+    deadline = time.monotonic() + 90
+    while (not started or started["f"].last_step < 10) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    agent = started["f"].procs["agent-1"]
+    lab_log = out / "logs" / "lab.log"
+    os.kill(agent.pid, signal.SIGSTOP)
+    try:
+        while "agent 1 is gone" not in lab_log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        os.kill(agent.pid, signal.SIGCONT)
+    t.join(120)
+    summary = result["summary"]
+    _assert_all_gone(summary)
+    text = lab_log.read_text()
+    assert "agent 1 is gone" in text and "agent 1 is back" in text
+    assert summary["agents_lost"] == [] and summary["agent_rejoins"] == 1
+    assert summary["collisions"] == 0 and summary["reached_formation"]
+    # the steps after the rejoin are answered again by everyone: at most the rejoin step itself waits
+    _, msgs = read_log(out / "run.mcap")
+    records = [m.message for m in msgs if m.topic.endswith("/lab/step")]
+    lost_steps = [r.step for r in records if 1 in r.lost]
+    assert lost_steps and lost_steps == list(range(lost_steps[0], lost_steps[-1] + 1))
+    back = lost_steps[-1] + 1
+    assert all(1 in r.counted for r in records if r.step > back + 1)
+    assert cli_main(["report", str(out / "run.mcap"), "--out", str(tmp_path / "report"), "--no-figures"]) == 0
+
+
+def test_a_flood_of_malformed_and_oversized_messages_is_bounded(tmp_path):
+    """Issue 16, item 4: 3 000 malformed messages on 300 distinct keys and 30 messages of 2 MB on the agents'
+    keys: counted in a bounded table, recorded with their first 256 bytes, logged a few times, dropped
+    unread when oversized; the decisions of the run are those of the same run without the flood."""
+    cfg = build_config({}, [])
+    out = tmp_path / "fleet"
+    flood: dict = {}
+
+    def on_started(fleet) -> None:
+        keys = fleet.keys
+        with open_session(session_config("client", connect=[fleet.spec.endpoint])) as s:
+            for k in range(3000):
+                reliable_put(s, f"{keys.prefix}/agent/x{k % 300}/metrics", b"\x00junk" * 200)
+            for k in range(30):  # blocking puts: none is dropped on the way, every one must be counted
+                reliable_put(s, keys.egress(k % 3), b"\x01" * 2_000_000)
+                reliable_put(s, keys.state(1), b"\x01" * 2_000_000)  # straight at agent 1's inbox
+        flood["done"] = True
+
+    summary = run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True, on_started=on_started)
+    _assert_all_gone(summary)
+    assert flood.get("done")
+    ref = simulate(formation(3, 1, cfg), cfg, "scdmpc").summary
+    for key in DECISION_KEYS:
+        assert summary[key] == ref[key], key
+    net = summary["network"]
+    malformed = net["messages_malformed"]
+    assert len(malformed) <= 33 and sum(malformed.values()) == 3000 and malformed["(other keys)"] == 3000 - 32 * 10
+    assert net["messages_dropped"]["oversized"] == 30
+    lab_log = (out / "logs" / "lab.log").read_text().splitlines()
+    assert len(lab_log) < 200, len(lab_log)
+    assert "oversized messages dropped: 30" in (out / "logs" / "agent-1.log").read_text()
+    assert (out / "run.mcap").stat().st_size < 3_000_000
+    _, msgs = read_log(out / "run.mcap")
+    junk = [m for m in msgs if m.metadata.get("kind") == "malformed"]
+    assert len(junk) == 3000 and all(len(m.data) <= 256 for m in junk)
+    assert cli_main(["report", str(out / "run.mcap"), "--out", str(tmp_path / "report"), "--no-figures"]) == 0
