@@ -9,7 +9,7 @@ from collections import defaultdict
 from datetime import UTC, datetime
 from pathlib import Path
 
-from deploy.logs.reader import LogError, chunk_index, read_log
+from deploy.logs.reader import LogError, LogInfo, chunk_index, iter_log
 
 
 def _stamp(ns: int) -> str:
@@ -17,7 +17,15 @@ def _stamp(ns: int) -> str:
 
 
 def describe_log(path: Path) -> str:
-    info, msgs = read_log(path, decode=False)
+    info = LogInfo(path)
+    counts: dict[tuple[str, str, str], int] = defaultdict(int)
+    links: dict[str, int] = defaultdict(int)
+    start, end = None, None
+    for m in iter_log(path, decode=False, info=info):  # streamed: a log of hours does not fit in memory
+        counts[(m.topic, m.encoding, m.link)] += 1
+        links[m.link] += 1
+        start = m.log_ns if start is None else min(start, m.log_ns)
+        end = m.log_ns if end is None else max(end, m.log_ns)
     lines = [f"log:        {path}"]
     if info.truncated:
         lines.append("state:      TRUNCATED (the writer did not finish; read up to the last complete chunk; "
@@ -27,11 +35,10 @@ def describe_log(path: Path) -> str:
         lines.append(f"index:      {index[0]} chunks ({', '.join(sorted(index[1]))}), chunk and message indexes")
     elif not info.truncated:
         lines.append("index:      none (seeking readers and Foxglove read it whole; `scdmpc repair` indexes it)")
-    if not msgs:
+    if start is None or end is None:
         lines.append("messages:   0")
         return "\n".join(lines)
-    start, end = min(m.log_ns for m in msgs), max(m.log_ns for m in msgs)
-    lines += [f"messages:   {len(msgs)}", f"start:      {_stamp(start)}", f"end:        {_stamp(end)}",
+    lines += [f"messages:   {info.messages}", f"start:      {_stamp(start)}", f"end:        {_stamp(end)}",
               f"duration:   {(end - start) / 1e9:.3f} s"]
     run = info.metadata.get("scdmpc.run", {})
     if run:
@@ -45,11 +52,6 @@ def describe_log(path: Path) -> str:
         if network:
             lines.append(f"network:    wifi {network.get('wifi')}, eth {network.get('eth')}, "
                          f"{len(network.get('links', {}))} per-link override(s)")
-    counts: dict[tuple[str, str, str], int] = defaultdict(int)
-    links: dict[str, int] = defaultdict(int)
-    for m in msgs:
-        counts[(m.topic, m.encoding, m.link)] += 1
-        links[m.link] += 1
     lines.append("links:      " + ", ".join(f"{k} {v}" for k, v in sorted(links.items())))
     lines.append(f"channels:   {len(counts)}")
     width = max(len(t) for t, _, _ in counts)
