@@ -39,7 +39,7 @@ from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory"),
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos"),
                    help="what to measure")
     p.add_argument("--vehicles", type=int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
@@ -53,7 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
     p.add_argument("--log", type=Path, default=None, help="replay: the run.mcap to play")
     p.add_argument("--rates", default="1,10", help="replay: playback rates (default 1,10)")
-    p.add_argument("--out", type=Path, default=None, help="lab-memory: the run's output directory (default: a temporary one)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="lab-memory, chaos: the runs' output directory (default: a temporary one)")
+    p.add_argument("--kills", type=int, default=10, help="chaos: agent kill cases (default 10)")
+    p.add_argument("--freezes", type=int, default=4, help="chaos: agent freeze cases (default 4)")
+    p.add_argument("--lab-kills", type=int, default=4, help="chaos: lab kill cases (default 4)")
 
 
 def _pin(cores: int) -> str:
@@ -257,10 +261,11 @@ def bench_matrix(args: argparse.Namespace) -> list[dict]:
 
 
 def _markdown(rows: list[dict]) -> str:
-    keys = list(rows[0])
+    keys = list(dict.fromkeys(k for r in rows for k in r))  # rows of different kinds: the union of their columns
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for r in rows:
-        lines.append("| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |")
+        lines.append("| " + " | ".join(f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, ""))
+                                       for k in keys) + " |")
     return "\n".join(lines)
 
 
@@ -344,9 +349,15 @@ def bench_lab_memory(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def bench_chaos(args: argparse.Namespace) -> list[dict]:
+    from deploy.study.chaos import bench_chaos as run
+
+    return run(args, load_config(args.config, args.overrides))
+
+
 def main(args: argparse.Namespace) -> int:
     # the relay bench measures other processes (which would inherit the pinning)
-    if args.kind in ("relay", "replay", "lab-memory"):  # it measures other processes (which would inherit the pinning)
+    if args.kind in ("relay", "replay", "lab-memory", "chaos"):  # it measures other processes (which would inherit the pinning)
         pinned = "not pinned (other processes measured)"
     elif args.kind == "matrix":  # one worker process per core; timings are noisy, decisions are not
         pinned = f"{args.cores} worker process(es)"
@@ -354,7 +365,8 @@ def main(args: argparse.Namespace) -> int:
         pinned = _pin(args.cores)
     t0 = time.monotonic()
     kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
-             "replay": bench_replay, "lab-memory": bench_lab_memory}
+             "replay": bench_replay, "lab-memory": bench_lab_memory,
+             "chaos": bench_chaos}
     rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")

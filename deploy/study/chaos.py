@@ -1,0 +1,163 @@
+"""``scdmpc bench chaos``: fault campaigns against real fleets (agent kills, agent freezes, lab kills).
+
+Every case is a real fleet (lab + agent processes on loopback) with one fault injected at a random
+moment (seeded: ``--seeds`` gives the campaign seed), and is judged from its summary and its log:
+
+* **kill** (simulated clock, 6-8 vehicles): SIGKILL one agent at a random step. Collisions, the smallest
+  distance of a live vehicle to the dead one after its death, whether the dead vehicle stood still
+  within 1 s, whether every other vehicle reached its goal, no process left.
+* **freeze** (real time at half speed, 4 vehicles): SIGSTOP one agent for 3-15 s, then SIGCONT. Whether
+  it was lost and came back (``agent_rejoins``), nobody lost at the end, and the deadline misses outside
+  the frozen window (plus 2 s to catch up).
+* **lab-kill** (simulated clock, 4 vehicles): SIGKILL the lab at a random step. The launcher must fail
+  with the lab's exit status and write no summary that claims success, ``info`` and ``report`` must read
+  the cut log, ``repair`` must index it, and no process may be left.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import random
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import Config, build_config
+from common.messages import StepRecord
+from common.metrics import RunMetrics
+from common.scenario import formation
+from deploy.logs.reader import read_log
+
+
+def _with(cfg: Config, overrides: list[str]) -> Config:
+    return build_config(cfg.to_dict(), overrides)
+
+
+def _gone(pids: list[int]) -> bool:
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        return False
+    return True
+
+
+def _records(out: Path) -> list[StepRecord]:
+    _, msgs = read_log(out / "run.mcap")
+    return [m.message for m in msgs if isinstance(m.message, StepRecord)]
+
+
+def kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
+    from deploy.fleet.launch import run_fleet
+
+    n, seed = rng.randint(6, 8), rng.randint(1, 10_000)
+    agent, step = rng.randrange(n), rng.randint(1, 80)
+    scenario = formation(n, seed, cfg)
+    summary = run_fleet(cfg, scenario, "scdmpc", out, quiet=True, kills=[(agent, step)])
+    records = _records(out)
+    lost_at = next((r.step for r in records if agent in r.lost), None)
+    after = [r for r in records if lost_at is not None and r.step >= lost_at]
+    d_dead = min((float(np.delete(np.hypot(*(x[:, :2] - x[agent, :2]).T), agent).min())
+                  for r in after for x in (r.states, *r.substates)), default=float("inf"))
+    per_s = int(round(1.0 / cfg.controller.dt_s))
+    stopped = bool(after) and any(abs(r.end_states[agent, 3]) <= 0.01 for r in after[:per_s])
+    at_goal = RunMetrics(cfg, scenario, scenario.paths(cfg), "scdmpc").at_goal(records[-1].end_states)
+    others = bool(np.delete(at_goal, agent).all())
+    return {"case": "kill", "vehicles": n, "seed": seed, "agent": agent, "step": step, "lost_at": lost_at,
+            "collisions": summary["collisions"], "min_distance_to_dead_m": round(d_dead, 4),
+            "stopped_within_1s": stopped, "others_at_goal": others,
+            "processes_gone": _gone([p["pid"] for p in summary["processes"]])}
+
+
+def freeze_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
+    from deploy.fleet.launch import run_fleet
+
+    seed, agent = rng.randint(1, 10_000), rng.randrange(4)
+    step, freeze_s = rng.randint(5, 40), rng.uniform(3.0, 15.0)
+    window: dict[str, int] = {}
+
+    def on_started(fleet: Any) -> None:
+        def freezer() -> None:
+            while fleet.last_step < step and fleet.procs["lab"].poll() is None:
+                time.sleep(0.02)
+            proc = fleet.procs[f"agent-{agent}"]
+            with contextlib.suppress(ProcessLookupError):
+                window["stop"] = time.time_ns()
+                os.kill(proc.pid, signal.SIGSTOP)
+                time.sleep(freeze_s)
+                os.kill(proc.pid, signal.SIGCONT)
+                window["cont"] = time.time_ns()
+
+        threading.Thread(target=freezer, daemon=True).start()
+
+    run_cfg = _with(cfg, ["lab.clock=realtime", "lab.time_scale=2"])
+    summary = run_fleet(run_cfg, formation(4, seed, run_cfg), "scdmpc", out, quiet=True, on_started=on_started)
+    _, msgs = read_log(out / "run.mcap")
+    late = [m.log_ns for m in msgs if isinstance(m.message, StepRecord) and m.message.deadline_missed]
+    lo, hi = window.get("stop", 0), window.get("cont", 0) + 2_000_000_000
+    return {"case": "freeze", "vehicles": 4, "seed": seed, "agent": agent, "step": step, "freeze_s": round(freeze_s, 1),
+            "rejoins": summary["agent_rejoins"], "lost_at_end": ",".join(summary["agents_lost"]) or "-",
+            "deadline_misses": summary["deadline_misses"],
+            "misses_outside_freeze": sum(not lo <= t <= hi for t in late), "collisions": summary["collisions"],
+            "processes_gone": _gone([p["pid"] for p in summary["processes"]])}
+
+
+def lab_kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
+    from deploy.cli import main as cli
+    from deploy.fleet.launch import FleetError, run_fleet
+
+    seed, step = rng.randint(1, 10_000), rng.randint(2, 150)
+    fleets: list[Any] = []
+
+    def on_started(fleet: Any) -> None:
+        fleets.append(fleet)
+
+        def killer() -> None:
+            while fleet.last_step < step and fleet.procs["lab"].poll() is None:
+                time.sleep(0.02)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(fleet.procs["lab"].pid, signal.SIGKILL)
+
+        threading.Thread(target=killer, daemon=True).start()
+
+    error = ""
+    run_cfg = _with(cfg, ["sim.stop_at_formation=false"])
+    try:
+        run_fleet(run_cfg, formation(4, seed, run_cfg), "scdmpc", out, quiet=True, on_started=on_started)
+    except FleetError as exc:
+        error = str(exc)
+    claims = (out / "summary.json").exists() and '"error"' not in (out / "summary.json").read_text()
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
+        info_ok = cli(["info", str(out / "run.mcap")]) == 0
+        report_ok = cli(["report", str(out / "run.mcap"), "--out", str(out / "report"), "--no-figures"]) == 0
+        repair_ok = cli(["repair", str(out / "run.mcap"), "--out", str(out / "repaired.mcap")]) == 0
+    pids = [p.pid for f in fleets for p in f.procs.values()]
+    return {"case": "lab-kill", "vehicles": 4, "seed": seed, "step": step,
+            "launcher_reported": "lab process exited with status -9" in error, "summary_claims_success": claims,
+            "info_reads": info_ok, "report_reads": report_ok, "repair_indexes": repair_ok,
+            "processes_gone": bool(fleets) and _gone(pids)}
+
+
+CASES = {"kill": kill_case, "freeze": freeze_case, "lab-kill": lab_kill_case}
+
+
+def bench_chaos(args: argparse.Namespace, cfg: Config) -> list[dict[str, Any]]:
+    """The campaign: --kills, --freezes and --lab-kills cases, seeded by the first of --seeds."""
+    import tempfile
+
+    rng = random.Random(args.seeds[0])
+    root = args.out or Path(tempfile.mkdtemp(prefix="scdmpc-chaos-"))
+    plan = ["kill"] * args.kills + ["freeze"] * args.freezes + ["lab-kill"] * args.lab_kills
+    rows = []
+    for k, case in enumerate(plan):
+        row = CASES[case](cfg, rng, root / f"{k:03d}-{case}")
+        rows.append(row)
+        print(f"chaos {k + 1}/{len(plan)}: {row}", flush=True)
+    return rows
