@@ -62,6 +62,8 @@ class AgentShell:
             k = self.keys
             state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
             alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"))
+            # the lab's token: an agent started by hand (a restart) has no launcher to stop it when the run ends
+            lab_sub = session.liveliness().declare_subscriber(k.lab_alive(), self.inbox.handler("lab"))
             self.pub_plan = reliable_publisher(session, k.egress(self.node)) if self.node.is_agent else None
             self.pub_metrics = reliable_publisher(session, k.metrics(self.node))
             self.pub_cmd = {j: reliable_publisher(session, k.command(j)) for j in self.core.vehicles}
@@ -71,7 +73,7 @@ class AgentShell:
                 self._loop()
             finally:
                 token.undeclare()
-                for sub in [state_sub, alive_sub, *self.link_subs.values()]:
+                for sub in [state_sub, alive_sub, lab_sub, *self.link_subs.values()]:
                     with contextlib.suppress(Exception):
                         sub.undeclare()
         self._say(f"stopped (malformed messages dropped: {self.malformed}, inbox overflows: {self.inbox.overflows}, "
@@ -95,6 +97,9 @@ class AgentShell:
                 self._on_plan(key, payload)
             elif kind == "alive" and "DELETE" in sample_kind:
                 self._on_lost(key)
+            elif kind == "lab" and "DELETE" in sample_kind:
+                self._say("the lab is gone (its liveliness token); stopping")
+                return
             self._tick()
 
     def _tick(self) -> None:

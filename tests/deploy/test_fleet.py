@@ -326,3 +326,39 @@ def test_a_flood_of_malformed_and_oversized_messages_is_bounded(tmp_path):
     junk = [m for m in msgs if m.metadata.get("kind") == "malformed"]
     assert len(junk) == 3000 and all(len(m.data) <= 256 for m in junk)
     assert cli_main(["report", str(out / "run.mcap"), "--out", str(tmp_path / "report"), "--no-figures"]) == 0
+
+
+def test_a_restarted_agent_process_picks_up_the_running_fleet(tmp_path):
+    """Issue 16, item 1: agent 1 is killed; a new agent process started by hand for it rejoins the running
+    fleet, its vehicle reaches its goal, and it stops by itself when the run ends (the lab's token goes)."""
+    import subprocess
+    import sys
+
+    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=30"])
+    out = tmp_path / "fleet"
+    restarted: list[subprocess.Popen] = []
+
+    def on_started(fleet) -> None:
+        def restart() -> None:
+            lab_log = out / "logs" / "lab.log"
+            deadline = time.monotonic() + 60
+            while "agent 1 is gone" not in lab_log.read_text() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            with open(tmp_path / "agent-1-restarted.log", "wb") as log:
+                restarted.append(subprocess.Popen([sys.executable, "-m", "agent", "--spec", str(out / "run_spec.json"),
+                                                   "--id", "1"], stdout=log, stderr=subprocess.STDOUT))
+
+        threading.Thread(target=restart, daemon=True).start()
+
+    summary = run_fleet(cfg, formation(3, 1, cfg), "scdmpc", out, quiet=True, kills=[(1, 10)], on_started=on_started)
+    try:
+        assert restarted and restarted[0].wait(timeout=30) == 0  # it stopped by itself
+    finally:
+        for p in restarted:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    _assert_all_gone(summary)
+    assert summary["agent_rejoins"] == 1 and summary["agents_lost"] == [] and summary["collisions"] == 0
+    assert summary["reached_formation"]
+    assert "the lab is gone" in (tmp_path / "agent-1-restarted.log").read_text()
