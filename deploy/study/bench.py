@@ -58,6 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kills", type=int, default=10, help="chaos: agent kill cases (default 10)")
     p.add_argument("--freezes", type=int, default=4, help="chaos: agent freeze cases (default 4)")
     p.add_argument("--lab-kills", type=int, default=4, help="chaos: lab kill cases (default 4)")
+    p.add_argument("--floods", type=int, default=1, help="chaos: flood cases (default 1)")
 
 
 def _pin(cores: int) -> str:

@@ -9,6 +9,9 @@ moment (seeded: ``--seeds`` gives the campaign seed), and is judged from its sum
 * **freeze** (real time at half speed, 4 vehicles): SIGSTOP one agent for 3-15 s, then SIGCONT. Whether
   it was lost and came back (``agent_rejoins``), nobody lost at the end, and the deadline misses outside
   the frozen window (plus 2 s to catch up).
+* **flood** (simulated clock, 4 vehicles): 100 000 malformed messages (half on 50 000 distinct keys, half on
+  every agent and lab key) and 500 messages of 2 MB (1 GB) on every key while the fleet runs. Counted,
+  bounded (lab memory, log size), decisions equal to the same run in-process, no process left.
 * **lab-kill** (simulated clock, 4 vehicles): SIGKILL the lab at a random step. The launcher must fail
   with the lab's exit status and write no summary that claims success, ``info`` and ``report`` must read
   the cut log, ``repair`` must index it, and no process may be left.
@@ -145,7 +148,48 @@ def lab_kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
             "processes_gone": bool(fleets) and _gone(pids)}
 
 
-CASES = {"kill": kill_case, "freeze": freeze_case, "lab-kill": lab_kill_case}
+def flood_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
+    from common.transport import open_session, reliable_put, session_config
+    from deploy.fleet.launch import run_fleet
+    from deploy.inprocess import simulate
+
+    seed = rng.randint(1, 10_000)
+    sent: dict[str, Any] = {}
+
+    def on_started(fleet: Any) -> None:
+        def flooder() -> None:
+            keys, n = fleet.keys, fleet.spec.scenario.n
+            targets = [k for j in range(n) for k in (keys.egress(j), keys.command(j), keys.metrics(j), keys.state(j))]
+            big = b"\x01" * 2_000_000
+            with open_session(session_config("client", connect=[fleet.spec.endpoint])) as s:
+                t0 = time.monotonic()
+                for k in range(100_000):
+                    reliable_put(s, targets[k % len(targets)] if k % 2 else f"{keys.prefix}/agent/x{k}/metrics",
+                                 b"\x00junk" + k.to_bytes(4, "little"))
+                for k in range(500):  # 1 GB
+                    reliable_put(s, targets[k % len(targets)], big)
+                sent.update(seconds=round(time.monotonic() - t0, 1), during_run=fleet.procs["lab"].poll() is None)
+
+        threading.Thread(target=flooder, daemon=True).start()
+
+    run_cfg = _with(cfg, ["sim.stop_at_formation=false", "sim.duration_s=60"])  # the flood ends within the run
+    scenario = formation(4, seed, run_cfg)
+    summary = run_fleet(run_cfg, scenario, "scdmpc", out, quiet=True, on_started=on_started)
+    ref = simulate(scenario, run_cfg, "scdmpc").summary
+    keys = ("reached_formation", "steps", "collisions", "fallbacks", "sync_rounds_max")
+    net = summary["network"]
+    return {"case": "flood", "vehicles": 4, "seed": seed, "flood_s": sent.get("seconds"),
+            "flood_within_run": sent.get("during_run", False),
+            "malformed_counted": sum(net["messages_malformed"].values()),
+            "malformed_keys": len(net["messages_malformed"]), "oversized": net["messages_dropped"]["oversized"],
+            "inbox_full": net["messages_dropped"]["inbox_full"],
+            "lab_max_mb": round(summary["memory_mb"]["lab"]["max_mb"], 1),
+            "log_mb": round((out / "run.mcap").stat().st_size / 1e6, 1),
+            "decisions_unchanged": all(summary[k] == ref[k] for k in keys), "collisions": summary["collisions"],
+            "processes_gone": _gone([p["pid"] for p in summary["processes"]])}
+
+
+CASES = {"kill": kill_case, "freeze": freeze_case, "lab-kill": lab_kill_case, "flood": flood_case}
 
 
 def bench_chaos(args: argparse.Namespace, cfg: Config) -> list[dict[str, Any]]:
@@ -154,7 +198,7 @@ def bench_chaos(args: argparse.Namespace, cfg: Config) -> list[dict[str, Any]]:
 
     rng = random.Random(args.seeds[0])
     root = args.out or Path(tempfile.mkdtemp(prefix="scdmpc-chaos-"))
-    plan = ["kill"] * args.kills + ["freeze"] * args.freezes + ["lab-kill"] * args.lab_kills
+    plan = ["kill"] * args.kills + ["freeze"] * args.freezes + ["lab-kill"] * args.lab_kills + ["flood"] * args.floods
     rows = []
     for k, case in enumerate(plan):
         row = CASES[case](cfg, rng, root / f"{k:03d}-{case}")
