@@ -31,6 +31,7 @@ protobuf schema; the JSON channels carry the full JSON Schemas below.
 
 from __future__ import annotations
 
+import colorsys
 import json
 import math
 from collections import defaultdict
@@ -337,6 +338,4 @@ def _finite(x: float) -> float | None:
 
 def _sender_colour(sender: int, n: int) -> tuple[float, float, float]:
     """A distinct hue per agent (HSV wheel)."""
-    import colorsys
-
     return colorsys.hsv_to_rgb((sender % max(n, 1)) / max(n, 1), 0.6, 0.95)
