@@ -62,16 +62,17 @@ def kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
 
     n, seed = rng.randint(6, 8), rng.randint(1, 10_000)
     agent, step = rng.randrange(n), rng.randint(1, 80)
-    scenario = formation(n, seed, cfg)
-    summary = run_fleet(cfg, scenario, "scdmpc", out, quiet=True, kills=[(agent, step)])
+    run_cfg = _with(cfg, ["sim.stop_at_formation=false"])  # the kill happens even after the others arrived
+    scenario = formation(n, seed, run_cfg)
+    summary = run_fleet(run_cfg, scenario, "scdmpc", out, quiet=True, kills=[(agent, step)])
     records = _records(out)
     lost_at = next((r.step for r in records if agent in r.lost), None)
     after = [r for r in records if lost_at is not None and r.step >= lost_at]
     d_dead = min((float(np.delete(np.hypot(*(x[:, :2] - x[agent, :2]).T), agent).min())
                   for r in after for x in (r.states, *r.substates)), default=float("inf"))
-    per_s = int(round(1.0 / cfg.controller.dt_s))
+    per_s = int(round(1.0 / run_cfg.controller.dt_s))
     stopped = bool(after) and any(abs(r.end_states[agent, 3]) <= 0.01 for r in after[:per_s])
-    at_goal = RunMetrics(cfg, scenario, scenario.paths(cfg), "scdmpc").at_goal(records[-1].end_states)
+    at_goal = RunMetrics(run_cfg, scenario, scenario.paths(run_cfg), "scdmpc").at_goal(records[-1].end_states)
     others = bool(np.delete(at_goal, agent).all())
     return {"case": "kill", "vehicles": n, "seed": seed, "agent": agent, "step": step, "lost_at": lost_at,
             "collisions": summary["collisions"], "min_distance_to_dead_m": round(d_dead, 4),
