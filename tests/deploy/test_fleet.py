@@ -362,3 +362,20 @@ def test_a_restarted_agent_process_picks_up_the_running_fleet(tmp_path):
     assert summary["agent_rejoins"] == 1 and summary["agents_lost"] == [] and summary["collisions"] == 0
     assert summary["reached_formation"]
     assert "the lab is gone" in (tmp_path / "agent-1-restarted.log").read_text()
+
+
+@pytest.mark.slow
+def test_nobody_comes_near_a_dead_vehicle_in_the_issue_case(tmp_path):
+    """Issue 16, item 2, the reported case (`--vehicles 6 --seed 2 --kill-agent 3@1`, once 0.182 m): the dead
+    vehicle is a hard obstacle (its braking plan is a committed plan); nobody comes within the safety
+    distance less 1 cm of it, at any plant sub-step."""
+    summary, out = _run(tmp_path, 6, 2, [], kills=[(3, 1)])
+    _assert_all_gone(summary)
+    assert summary["agents_lost"] == ["3"] and summary["collisions"] == 0
+    _, msgs = read_log(out / "run.mcap")
+    records = [m.message for m in msgs if m.topic.endswith("/lab/step")]
+    after = [r for r in records if 3 in r.lost]
+    assert after
+    d_safe = build_config({}, []).controller.safety_distance_m
+    closest = min(float(np.delete(np.hypot(*(x[:, :2] - x[3, :2]).T), 3).min()) for r in after for x in (r.states, *r.substates))
+    assert closest >= d_safe - 0.01, closest
