@@ -10,7 +10,8 @@ moment (seeded: ``--seeds`` gives the campaign seed), and is judged from its sum
   it was lost and came back (``agent_rejoins``), nobody lost at the end, and the deadline misses outside
   the frozen window (plus 2 s to catch up).
 * **flood** (simulated clock, 4 vehicles): 100 000 malformed messages (half on 50 000 distinct keys, half on
-  every agent and lab key) and 500 messages of 2 MB (1 GB) on every key while the fleet runs. Counted,
+  every key of the run: the agents', the links', the lab's control, progress, step and truth keys) and 500
+  messages of 2 MB (1 GB) on those keys while the fleet runs. Counted,
   bounded (lab memory, log size), decisions equal to the same run in-process, no process left.
 * **lab-kill** (simulated clock, 4 vehicles): SIGKILL the lab at a random step. The launcher must fail
   with the lab's exit status and write no summary that claims success, ``info`` and ``report`` must read
@@ -161,6 +162,8 @@ def flood_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
         def flooder() -> None:
             keys, n = fleet.keys, fleet.spec.scenario.n
             targets = [k for j in range(n) for k in (keys.egress(j), keys.command(j), keys.metrics(j), keys.state(j))]
+            targets += [keys.link(q, j) for q in range(n) for j in range(n) if q != j]
+            targets += [keys.control(), keys.progress(), keys.step_record(), keys.truth()]
             big = b"\x01" * 2_000_000
             with open_session(session_config("client", connect=[fleet.spec.endpoint])) as s:
                 t0 = time.monotonic()
