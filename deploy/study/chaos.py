@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config, build_config
+from common.errors import ScdmpcError
 from common.messages import StepRecord
 from common.metrics import RunMetrics
 from common.scenario import formation
@@ -205,7 +206,10 @@ def bench_chaos(args: argparse.Namespace, cfg: Config) -> list[dict[str, Any]]:
     plan = ["kill"] * args.kills + ["freeze"] * args.freezes + ["lab-kill"] * args.lab_kills + ["flood"] * args.floods
     rows = []
     for k, case in enumerate(plan):
-        row = CASES[case](cfg, rng, root / f"{k:03d}-{case}")
+        try:
+            row = CASES[case](cfg, rng, root / f"{k:03d}-{case}")
+        except ScdmpcError as exc:  # the fleet did not come up (an overloaded machine): say so, go on
+            row = {"case": case, "error": str(exc)[:200]}
         rows.append(row)
         print(f"chaos {k + 1}/{len(plan)}: {row}", flush=True)
     return rows
