@@ -116,8 +116,11 @@ def freeze_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
 
 
 def lab_kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
-    from deploy.cli import main as cli
     from deploy.fleet.launch import FleetError, run_fleet
+    from deploy.logs.info import describe_log
+    from deploy.logs.reader import LogError, open_run_log
+    from deploy.logs.repair import repair
+    from deploy.logs.report import recompute
 
     seed, step = rng.randint(1, 10_000), rng.randint(2, 150)
     fleets: list[Any] = []
@@ -140,10 +143,16 @@ def lab_kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
     except FleetError as exc:
         error = str(exc)
     claims = (out / "summary.json").exists() and '"error"' not in (out / "summary.json").read_text()
-    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
-        info_ok = cli(["info", str(out / "run.mcap")]) == 0
-        report_ok = cli(["report", str(out / "run.mcap"), "--out", str(out / "report"), "--no-figures"]) == 0
-        repair_ok = cli(["repair", str(out / "run.mcap"), "--out", str(out / "repaired.mcap")]) == 0
+    def works(fn: Any) -> bool:
+        try:
+            fn()
+        except LogError:
+            return False
+        return True
+
+    info_ok = works(lambda: describe_log(out / "run.mcap"))
+    report_ok = works(lambda: recompute(open_run_log(out / "run.mcap")))
+    repair_ok = works(lambda: repair(out / "run.mcap", out / "repaired.mcap"))
     pids = [p.pid for f in fleets for p in f.procs.values()]
     return {"case": "lab-kill", "vehicles": 4, "seed": seed, "step": step,
             "launcher_reported": "lab process exited with status -9" in error, "summary_claims_success": claims,

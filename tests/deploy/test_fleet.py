@@ -334,7 +334,9 @@ def test_a_restarted_agent_process_picks_up_the_running_fleet(tmp_path):
     import subprocess
     import sys
 
-    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=30"])
+    # the run ends at the formation, which needs vehicle 1 back: it cannot end before the restart (120 s of
+    # simulated time is far more than a restart takes, even on a loaded machine)
+    cfg = build_config({}, ["sim.duration_s=120"])
     out = tmp_path / "fleet"
     restarted: list[subprocess.Popen] = []
 
