@@ -88,6 +88,12 @@ def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
+def viewer_publisher(session: zenoh.Session, key: str) -> Any:
+    """A publisher for viewers (the live view): it drops rather than waits when a subscriber is slow, so no
+    viewer can stall the publishing process."""
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.DROP)
+
+
 def reliable_put(session: zenoh.Session, key: str, payload: bytes) -> None:
     session.put(key, payload, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
 

@@ -105,7 +105,7 @@ def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool) ->
     record, now = done.record, time.time_ns()
     payload = codec.encode(record)
     lab.recorder.write(lab.keys.step_record(), payload, link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
-    lab.pub(lab.keys.step_record()).put(payload)  # for viewers (the live view); no agent subscribes
+    lab.viewer_pub.put(payload)  # for viewers (the live view); no agent subscribes
     lab.recorder.flush()
     progress = {"step": record.step + 1, "total": core.n_steps, "reached": done.reached,
                 "lost": sorted(x.name for x in core.lost)}

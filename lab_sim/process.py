@@ -37,7 +37,7 @@ from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
 from common.nodes import LAB, Node
 from common.runspec import RunSpec
-from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config
+from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config, viewer_publisher
 from lab_sim import clock
 from lab_sim.core import CommandDelivery, Delivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery, lab_summary
 from lab_sim.netem import NetemService
@@ -89,6 +89,7 @@ class LabProcess:
                 subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"),
                                                                     history=True))
                 self.netem = NetemService(session, k.netem(), self.relay.network)
+                self.viewer_pub = viewer_publisher(session, k.step_record())
                 token = session.liveliness().declare_token(k.lab_alive())
                 self.say(f"router on {self.listen}, run {self.spec.run_id}, {self.core.n} vehicles, "
                          f"{self.spec.controller}, clock {self.cfg.lab.clock}")
