@@ -112,7 +112,8 @@ class _Sink:
 
 def export(log_path: Path, out: Path, quiet: bool = True) -> Exported:
     """Write the view file ``out`` (and its layout) from the log ``log_path``; see the module docstring."""
-    log = run_header(log_path, log_metadata(log_path))
+    metadata = log_metadata(log_path)
+    log = run_header(log_path, metadata)
     t0, to_sim = sim_time_map(log)
     info = LogInfo(log_path)
     view = FleetView(log.cfg, log.scenario, log.controller, t0_ns=t0, substeps=True)
@@ -122,9 +123,7 @@ def export(log_path: Path, out: Path, quiet: bool = True) -> Exported:
     netem_schema = json_view_schema(NETEM_CHANGE_SCHEMA)
     progress = Progress("export", not quiet)
     total = int(round(log.cfg.sim.duration_s / log.cfg.controller.dt_s))  # steps planned (a run may stop earlier)
-    run_meta = {"config": json.dumps(log.cfg.to_dict()), "scenario": json.dumps(log.scenario.to_dict()),
-                "run_id": log.keys.run_id, "controller": log.controller, "clock": log.clock,
-                "time_scale": str(log.time_scale)}
+    run_meta = metadata["scdmpc.run"]  # the run's own record, as the lab wrote it
     export_meta = {"source": str(log_path), "time": "simulated", "t0_wall_ns": str(t0)}
     with atomic_output(out) as f:
         sink = _Sink(f, run_meta, export_meta)
