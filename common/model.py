@@ -106,6 +106,21 @@ class VehicleModel:
             out[:, k + 1, 3:] = inputs[:, k]
         return out
 
+    def emergency_braking(self, z0: np.ndarray, decel_mps2: float, dt_s: float, substeps: int, periods: int) -> np.ndarray:
+        """States (periods+1, 5) at the period boundaries of a vehicle braking from z0 (5,) at decel_mps2 with the
+        steering held, the speed lowered every one of the ``substeps`` sub-steps of a period: the lab plant's
+        braking of a lost vehicle, step for step (the agents predict it with this)."""
+        out = np.empty((periods + 1, STATE_DIM))
+        z = np.array(z0, dtype=float)
+        out[0] = z
+        h = dt_s / substeps
+        for k in range(periods):
+            for _ in range(substeps):
+                u = np.array([brake_speed(z[3], decel_mps2 * h), z[4]])
+                z = np.concatenate([self.rk4_pose(z[:3], u, h), u])
+            out[k + 1] = z
+        return out
+
     def casadi_step(self, dt_s: float, substeps: int = 1) -> Any:
         """casadi Function F(z[5], u[2]) -> z+[5], the discrete model the OCPs use."""
         import casadi as ca

@@ -5,8 +5,16 @@ A vehicle follows the input sequence of its latest valid :class:`Command` (input
 arrives after its first period (``start_time_ns + dt_ns``) is late and refused: the vehicle goes
 on with the command it follows, so it is always on one whole plan, never on a mix of two. When no valid
 command has arrived for ``command_timeout_s`` (or the sequence ran out), it brakes to a stop at the
-acceleration limit with the steering held. :meth:`Plant.emergency_stop` (the lab's reaction to a
-dead agent) drops the vehicle's command and brakes it at ``stop_deceleration_mps2`` at once.
+acceleration limit with the steering held.
+
+A vehicle whose agent is gone (:meth:`Plant.lose`, the lab's reaction to a dead agent) takes no command from
+then on. It goes on with the command it follows until the lab names a braking time
+(:meth:`Plant.brake_at`: the end of the period after the first state list that shows it uncontrolled), then
+drops it and brakes at ``stop_deceleration_mps2`` with the steering held
+(:meth:`VehicleModel.emergency_braking`, which every agent uses to predict it). So every other vehicle
+meets it on the plan it was known to follow up to the first moment the others can change their own
+plans (their next period is fixed), and on a braking they all predict alike after it. A lost vehicle with no
+command to follow brakes at ``stop_deceleration_mps2`` at once.
 Pure: time is passed in, nothing is read or written.
 """
 
@@ -16,6 +24,8 @@ import numpy as np
 
 from common.messages import Command
 from common.model import SPEED, STEER, VehicleModel, brake_speed
+
+NEVER_NS = np.iinfo(np.int64).max
 
 
 class Plant:
@@ -31,17 +41,25 @@ class Plant:
         self.commands: list[Command | None] = [None] * len(starts)
         self.received_ns = np.full(len(starts), -1, dtype=np.int64)
         self.stopped = np.zeros(len(starts), dtype=bool)
-        self.emergency = np.zeros(len(starts), dtype=bool)
+        self.lost = np.zeros(len(starts), dtype=bool)
+        self.brake_from_ns = np.full(len(starts), NEVER_NS, dtype=np.int64)
         self.stop_decel = stop_deceleration_mps2 or model.params.max_acceleration_mps2
 
-    def emergency_stop(self, j: int) -> None:
-        """Brake vehicle j now and ignore its commands from here on."""
-        self.emergency[j] = True
-        self.commands[j] = None
+    def lose(self, j: int) -> None:
+        """Vehicle j's agent is gone: it takes no command from now on, and goes on with the one it follows
+        until :meth:`brake_at`'s time."""
+        self.lost[j] = True
+
+    def brake_at(self, j: int, t_ns: int) -> None:
+        """Lost vehicle j drops its command at t_ns (if still following one) and brakes."""
+        if self.lost[j]:
+            self.brake_from_ns[j] = min(self.brake_from_ns[j], t_ns)
 
     def release(self, j: int) -> None:
-        """Vehicle j takes commands again (its agent is back); until one arrives it keeps braking."""
-        self.emergency[j] = False
+        """Vehicle j takes commands again (its agent is back); it goes on with what it was doing until one
+        arrives."""
+        self.lost[j] = False
+        self.brake_from_ns[j] = NEVER_NS
 
     @property
     def n(self) -> int:
@@ -50,7 +68,7 @@ class Plant:
     def apply(self, command: Command, now_ns: int) -> bool:
         """Accept a command for its vehicle at simulation time now_ns; returns False if rejected."""
         j = command.vehicle_id
-        if not 0 <= j < self.n or self.emergency[j] or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
+        if not 0 <= j < self.n or self.lost[j] or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
             return False
         old = self.commands[j]
         if old is not None and command.step < old.step:
@@ -65,7 +83,7 @@ class Plant:
         """(N,) int64: the step of the command each vehicle follows at t_ns (-1: none, it brakes by itself)."""
         out = np.full(self.n, -1, dtype=np.int64)
         for j, cmd in enumerate(self.commands):
-            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns \
+            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns and t_ns < self.brake_from_ns[j] \
                     and 0 <= (t_ns - cmd.start_time_ns) // cmd.dt_ns < len(cmd.inputs):
                 out[j] = cmd.step
         return out
@@ -74,6 +92,8 @@ class Plant:
         u = np.empty((self.n, 2))
         lo, hi = self.model.input_lower, self.model.input_upper
         for j, cmd in enumerate(self.commands):
+            if t_ns >= self.brake_from_ns[j]:
+                self.commands[j] = cmd = None  # lost, and its time to brake has come
             k = -1
             if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns:
                 k = int((t_ns - cmd.start_time_ns) // cmd.dt_ns)
@@ -82,7 +102,7 @@ class Plant:
                 self.stopped[j] = False
             else:  # no valid command: brake to a stop
                 v = self.states[j, SPEED]
-                decel = self.stop_decel if self.emergency[j] else self.model.params.max_acceleration_mps2
+                decel = self.stop_decel if self.lost[j] else self.model.params.max_acceleration_mps2
                 dv = decel * self.substep_s
                 u[j] = (brake_speed(v, dv), self.states[j, STEER])
                 self.stopped[j] = True

@@ -357,3 +357,42 @@ def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypa
     if drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
         assert hit == {k}
     assert summary["reached_formation"] and summary["collisions"] == 0
+
+
+def test_a_lost_vehicle_is_predicted_exactly_as_the_lab_moves_it():
+    """Agent 1 dies after step K-1: state list K shows its vehicle uncontrolled, still on its command. Agent 0's
+    prediction of it (its plan of step K-1 for one period, then the lab's emergency braking) is the trajectory the
+    plant then drives, over the whole horizon; and it is a plan agent 0's new plans keep the safety distance to."""
+    from deploy.inprocess import InProcessBus
+
+    sc, (a0, a1) = _two_agents(CFG)
+    core = LabCore(CFG, sc, "scdmpc")
+    for a in (a0, a1):
+        core.agent_up(a.node)
+
+    def step(k, bus):
+        msg = core.begin_step(k)
+        results, _ = bus.run_step(msg)
+        for r in results:
+            for cmd in r.commands:
+                core.apply_command(cmd, msg.sim_time_ns)
+        core.finish_step(core.advance_plant(), step_compute_ms=0.0)
+
+    both = InProcessBus([a0, a1])
+    kill = 6
+    for k in range(kill):
+        step(k, both)
+    assert core.plant.states[1, SPEED] > 0.3  # it is moving when it dies
+    core.agent_lost(a1.node)
+    alone = InProcessBus([a0])
+    actual = []
+    for k in range(kill, kill + CFG.controller.horizon_steps + 1):
+        actual.append(core.plant.states[1].copy())
+        step(k, alone)
+        if k == kill:
+            predicted = a0.s.committed[1]
+            assert not a0.s.controlled[1] and a0.s.command_steps[1] == kill - 1
+            assert any(q == 1 for q, _ in a0._constraints())
+    actual = np.array(actual)
+    assert np.abs(predicted[:, :2] - actual[:, :2]).max() < 1e-3
+    assert actual[-1, SPEED] == 0.0 and actual[2, SPEED] < actual[1, SPEED]  # it braked after one period

@@ -86,11 +86,56 @@ def test_a_lost_agent_is_uncontrolled_and_its_vehicle_brakes():
     core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
     assert core.agent_lost(Node.agent(1)) and not core.agent_lost(Node.agent(1))
     assert core.expected() == [Node.agent(0)] and core.state_targets() == [Node.agent(0)]
+    core.advance_plant()
     msg = core.begin_step(1)
     assert list(msg.controlled_mask()) == [True, False]
     assert not core.apply_command(_command(1, 1, 1, 0.5, DT_NS), DT_NS)  # ignored from now on
     core.agent_lost(Node.agent(0))
     assert core.all_gone
+
+
+def test_a_lost_vehicle_keeps_to_its_command_one_period_past_the_state_list_that_shows_it_then_brakes_hard():
+    """Closed form: 0.5 m/s straight on over steps 0 and 1 (lost during step 0, shown uncontrolled in state list
+    1), then from the start of step 2 the speed falls by decel * h every sub-step, to rest."""
+    core = _core()
+    cfg, h = core.cfg, core.cfg.controller.dt_s / core.cfg.sim.plant_substeps
+    core.begin_step(0)
+    core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
+    core.agent_lost(Node.agent(1))  # mid-step 0: the state list of step 0 said controlled
+    x0 = core.plant.states[1, 0]
+    core.advance_plant()
+    msg = core.begin_step(1)
+    assert not msg.controlled_mask()[1] and msg.command_steps[1] == 0  # still on its command
+    core.advance_plant()
+    assert core.plant.states[1, 0] == pytest.approx(x0 + 2 * 0.5 * cfg.controller.dt_s, abs=1e-9)
+    assert core.plant.states[1, 3] == 0.5
+    msg = core.begin_step(2)
+    assert msg.command_steps[1] == -1  # its braking time has come
+    core.advance_plant()
+    decel, speeds = cfg.sim.stop_deceleration_mps2, []
+    v = 0.5
+    while v > 0:
+        v = max(v - decel * h, 0.0)
+        speeds.append(v)
+    assert len(speeds) <= cfg.sim.plant_substeps  # 0.5 m/s at 3 m/s^2: at rest within the period
+    assert core.plant.states[1, 3] == 0.0
+    assert core.plant.states[1, 0] == pytest.approx(x0 + 2 * 0.5 * cfg.controller.dt_s + h * sum(speeds), abs=1e-9)
+    # and the model's emergency braking (what the agents predict) is exactly this
+    z = np.array([x0 + 0.2, 2.0, 0.0, 0.5, 0.0])
+    assert core.plant.model.emergency_braking(z, decel, cfg.controller.dt_s, cfg.sim.plant_substeps, 2)[1, 0] \
+        == pytest.approx(z[0] + h * sum(speeds), abs=1e-9)
+
+
+def test_an_agent_back_before_its_braking_time_keeps_its_vehicle_going():
+    core = _core()
+    core.begin_step(0)
+    core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
+    core.agent_lost(Node.agent(1))
+    core.advance_plant()
+    core.begin_step(1)
+    assert core.agent_up(Node.agent(1))  # back within the period
+    core.advance_plant()
+    assert core.begin_step(2).command_steps[1] == 0 and core.plant.states[1, 3] == 0.5
 
 
 def test_the_central_controller_answers_for_every_vehicle():
