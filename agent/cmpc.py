@@ -15,6 +15,7 @@ from agent.controller import Status, StepResult, plan_command
 from agent.feasibility import check_plans
 from agent.ocp import MultiVehicleOcp
 from agent.protocol import braking_plan, shifted_plan, shifted_warm_start
+from agent.solvers import SolverSource
 from common.config import Config
 from common.messages import AgentMetrics, PlanMessage, VehicleStates
 from common.model import VehicleModel
@@ -32,7 +33,8 @@ class CentralController:
         self.vehicles = tuple(range(self.n))
         self.model = VehicleModel(cfg.vehicle)
         self.refs = FleetReferences(paths, cfg.vehicle.max_speed_mps)
-        self.ocp = MultiVehicleOcp(self.model, cfg.controller, self.n, None, 0)
+        self.ocp = MultiVehicleOcp(self.model, cfg.controller, self.n, None, 0,
+                                   source=SolverSource.from_config(cfg.controller))
         self.solver_effort = 0.0  # the solver work (OcpResult.work) of every solve so far (the modelled time)
         if solve_log is not None:
             self.ocp.solve_times_s = solve_log.setdefault(self.n, [])

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from agent.solvers import SolverSource
 from common.config import ControllerConfig
 from common.model import INPUT_DIM, SPEED, STATE_DIM, STEER, YAW, VehicleModel
 
@@ -87,7 +88,7 @@ class MultiVehicleOcp:
 
     def __init__(self, model: VehicleModel, cfg: ControllerConfig, n_vehicles: int,
                  pairs: list[tuple[int, int]] | None = None, n_obstacles: int = 0, solver: str | None = None,
-                 tube: bool = False):
+                 tube: bool = False, source: SolverSource | None = None):
         self.model = model
         # committed variant: every vehicle keeps within a tube around a given trajectory, and avoids every
         # obstacle (not only vehicle 0, as in the local OCP of the paper variant)
@@ -104,6 +105,7 @@ class MultiVehicleOcp:
             # solved the same problems in at most 24 iterations, 162 ms)
             choice = "ipopt" if tube or n_vehicles > cfg.solver_fatrop_max_vehicles else "fatrop"
         self.solver_name = choice
+        self.source = source or SolverSource("off")
         self._build()
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
 
@@ -240,13 +242,13 @@ class MultiVehicleOcp:
                     "fatrop": {"print_level": 0, "mu_init": cfg.solver_mu_init, "bound_push": cfg.solver_bound_push,
                                "max_iter": cfg.solver_max_iter,
                                "tol": cfg.solver_tolerance}}
-            self._solver = ca.nlpsol("local_ocp", "fatrop", nlp, opts)
+            self._solver = self.source.nlpsol("local_ocp", "fatrop", nlp, opts)
         elif self.solver_name == "ipopt":
             opts = {"expand": True, "print_time": False,
                     "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.solver_max_iter, "mu_init": cfg.solver_mu_init,
                               "bound_push": cfg.solver_bound_push, "bound_frac": cfg.solver_bound_push,
                               "tol": cfg.solver_tolerance, "acceptable_tol": cfg.solver_acceptable_tolerance}}
-            self._solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
+            self._solver = self.source.nlpsol("local_ocp", "ipopt", nlp, opts)
         else:
             raise ValueError(f"unknown solver {self.solver_name!r}")
         # index maps to unpack the stage-ordered decision vector

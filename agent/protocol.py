@@ -45,6 +45,7 @@ import numpy as np
 from agent.controller import Status, StepResult, plan_command
 from agent.feasibility import Feasibility, check_plans
 from agent.ocp import MultiVehicleOcp, reference_guess
+from agent.solvers import SolverSource, problem_descriptor
 from agent.sync import average, metropolis_weights, owner_weights, spread, unwrap_like
 from common.config import Config
 from common.graph import CouplingGraph, coupling_graph
@@ -72,6 +73,7 @@ class SolverBank:
         self.model, self.cfg = model, cfg
         self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
         self._ocps: dict[tuple[int, int, bool], MultiVehicleOcp] = {}
+        self.source = SolverSource.from_config(cfg.controller)  # interpreted or compiled (agent/solvers.py)
 
     def slots(self, m: int, tube: bool = False) -> int:
         """Obstacle slots of an m-vehicle problem (the committed variant's tube OCP: its hard slots)."""
@@ -86,30 +88,45 @@ class SolverBank:
             slots = self.slots(m, tube)  # as many solvers to build at start-up (agents are ready sooner)
         key = (m, slots, tube)
         if key not in self._ocps:
-            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube)
+            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube, source=self.source)
+            if self.source.mode == "build":
+                self.source.remember(self.descriptor(*key))
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
             self._ocps[key] = ocp
         return self._ocps[key]
 
+    def descriptor(self, m: int, slots: int, tube: bool) -> str:
+        """The cheap name of problem (m, slots, tube) in the solver cache (:func:`agent.solvers.problem_descriptor`)."""
+        controller = {k: v for k, v in self.cfg.controller.__dict__.items()
+                      if k not in ("compiled_solvers", "solver_cache_dir", "solver_jit_flags")}
+        return problem_descriptor({"m": m, "slots": slots, "tube": tube, "controller": controller,
+                                   "vehicle": self.cfg.vehicle.__dict__}, self.source.flags)
+
+    def cached(self, m: int, n_obstacles: int = 0, tube: bool = False) -> bool:
+        """Whether the solver cache holds this problem's compiled solver (nothing built)."""
+        slots = min(n_obstacles, self.slots(m, tube))
+        if tube and slots:
+            slots = self.slots(m, tube)
+        return self.source.holds(self.descriptor(m, slots, tube))
+
     @staticmethod
     def for_fleet(cfg: Config, n_vehicles: int, solve_log: dict[int, list[float]] | None = None) -> SolverBank:
         """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now."""
         bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)
-        if cfg.controller.variant == "committed":
-            bank.prebuild(min(n_vehicles, max(cfg.controller.committed_cluster_max, cfg.controller.committed_component_max)),
-                          tube=True)
-        else:
-            bank.prebuild(min(n_vehicles, cfg.coupling.max_degree + 1))
+        for m, k, tube in SolverBank.fleet_problems(cfg, n_vehicles):
+            bank.get(m, k, tube)
         return bank
 
-    def prebuild(self, max_vehicles: int, tube: bool = False) -> float:
-        """Build every solver for 1..max_vehicles vehicles now (start-up); returns the seconds it took."""
-        t0 = time.perf_counter()
-        for m in range(1, max_vehicles + 1):
-            for k in ((0, self.slots(m, tube)) if tube else range(self.slots(m) + 1)):
-                self.get(m, k, tube)
-        return time.perf_counter() - t0
+    @staticmethod
+    def fleet_problems(cfg: Config, n_vehicles: int) -> list[tuple[int, int, bool]]:
+        """(vehicles, obstacle slots, tube) of every OCP an agent of an ``n_vehicles`` fleet can need."""
+        cc = cfg.controller
+        if cc.variant == "committed":
+            top = min(n_vehicles, max(cc.committed_cluster_max, cc.committed_component_max))
+            return [(m, k, True) for m in range(1, top + 1) for k in sorted({0, cc.committed_slots})]
+        top = min(n_vehicles, cfg.coupling.max_degree + 1)
+        return [(m, k, False) for m in range(1, top + 1) for k in range(cc.obstacle_slots + 1)]
 
 
 def predict_constant_input(model: VehicleModel, state: np.ndarray, steps: int, dt_s: float) -> np.ndarray:

@@ -73,6 +73,12 @@ class ControllerConfig:
     solver_max_iter: int = _f(100, "1", "iteration limit of the NLP solver", lo=1)
     solver_tolerance: float = _f(1e-5, "1", "KKT tolerance of the NLP solver (fatrop's 1e-8 default stalls near the optimum)",
                                  lo=1e-12)
+    compiled_solvers: str = _f("cached", "-", "compiled NLP solvers (agent/solvers.py): off (interpreted), cached (compiled "
+                               "where the cache holds them, else interpreted), build (compile missing ones first; "
+                               "scdmpc build-solvers)", choices=("off", "cached", "build"))
+    solver_cache_dir: str = _f("", "path", "where compiled solvers are kept (empty: $XDG_CACHE_HOME/scdmpc/solvers, "
+                               "else ~/.cache/scdmpc/solvers)")
+    solver_jit_flags: str = _f("-O2", "-", "C compiler flags of compiled solvers, space-separated (part of the cache key)")
     sync_rule: str = _f("owner", "-", "synchronization weights: owner (exact in 2 rounds) or metropolis (iterative)",
                         choices=("owner", "metropolis"))
     sync_tolerance: float = _f(5e-4, "m, rad, m/s", "copies of a plan agree when every entry differs by at most this", lo=1e-12)
@@ -403,6 +409,10 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError("scenario.reference_speed_mps must not exceed vehicle.max_speed_mps")
     if cfg.coupling.radius_m > cfg.coupling.obstacle_radius_m:
         raise ConfigError("coupling.radius_m must not exceed coupling.obstacle_radius_m")
+    flags = cfg.controller.solver_jit_flags.split()
+    if not flags or not all(re.fullmatch(r"-[A-Za-z0-9_=.,+-]+", f) for f in flags):
+        raise ConfigError(f"controller.solver_jit_flags: expected compiler options such as '-O2' or '-O3 -march=native', "
+                          f"got {cfg.controller.solver_jit_flags!r}")
 
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:

@@ -28,6 +28,7 @@ from deploy.args import (
     seconds,
 )
 from deploy.progress import Progress
+from deploy.solvers import prepare_solvers
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -131,6 +132,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from deploy.inprocess import simulate
 
     cfg, scenario = prepare_run(args)
+    prepare_solvers(cfg, args.controller, scenario.n, args.quiet)
     progress = Progress(f"{args.controller} x{scenario.n}", not args.quiet)
     outcome = simulate(scenario, cfg, args.controller, progress)
     progress.close()
@@ -149,6 +151,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     args.overrides = [*launch_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
+    prepare_solvers(cfg, args.controller, scenario.n, args.quiet)
     summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills,
                         foxglove_port=args.foxglove, overwrite=args.overwrite)
     if not args.quiet:
@@ -276,6 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=replay.cmd_replay)
     _add_scenario_parser(sub.add_parser("scenario", help="draw a scenario (family, file or formation) to a PNG; "
                                                          "print it as scenario TOML"))
+    from deploy import solvers
+
+    solvers.add_arguments(sub.add_parser("build-solvers", help="compile the NLP solvers a fleet needs into the cache "
+                                                               "(faster agents; once per machine and settings)"))
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

@@ -9,8 +9,8 @@ import time
 class Progress:
     """``progress(done, total, note="")`` after each unit of work; ``close()`` at the end."""
 
-    def __init__(self, label: str, enabled: bool = True):
-        self.label, self.enabled = label, enabled
+    def __init__(self, label: str, enabled: bool = True, unit: str = "step"):
+        self.label, self.enabled, self.unit = label, enabled, unit
         self.tty = sys.stderr.isatty()
         self.t0 = time.monotonic()
         self.last_decile = -1
@@ -20,13 +20,13 @@ class Progress:
             return
         elapsed = time.monotonic() - self.t0
         if self.tty:
-            sys.stderr.write(f"\r{self.label}: step {done}/{total}  {elapsed:5.1f} s{note}   ")
+            sys.stderr.write(f"\r{self.label}: {self.unit} {done}/{total}  {elapsed:5.1f} s{note}   ")
             sys.stderr.flush()
         else:
             decile = int(10 * done / max(total, 1))
             if decile != self.last_decile:
                 self.last_decile = decile
-                sys.stderr.write(f"{self.label}: step {done}/{total} ({elapsed:.1f} s){note}\n")
+                sys.stderr.write(f"{self.label}: {self.unit} {done}/{total} ({elapsed:.1f} s){note}\n")
 
     def close(self) -> None:
         if self.enabled and self.tty:
