@@ -213,7 +213,8 @@ class SolverSource:
                "jit_options": {"flags": list(self.flags), "verbose": False, "compiler": COMPILER, "cleanup": False,
                                "directory": str(lib) + os.sep}}
         saved = lib / "solver.casadi"
-        solver = ca.nlpsol(name, plugin, nlp, {**opts, **jit})
+        with contextlib.chdir(lib):  # casadi 3.8 writes the generated source to the working directory
+            solver = ca.nlpsol(name, plugin, nlp, {**opts, **jit})
         solver.save(str(saved))
         for f in lib.iterdir():
             if f.suffix in (".c", ".o"):
