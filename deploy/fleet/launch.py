@@ -48,6 +48,17 @@ def child_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def _progress_report(info: Any) -> tuple[int, int, list[int]] | None:
+    """(steps done, total, lost vehicles) of a progress message, or None if it is not a well-formed one."""
+    if not isinstance(info, dict):
+        return None
+    step, total, lost = info.get("step", 0), info.get("total", 1), info.get("lost") or []
+    if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**40 for v in (step, total)) \
+            or not isinstance(lost, list) or not all(isinstance(v, int) for v in lost):
+        return None
+    return step, max(total, 1), lost[:64]
+
+
 class FleetError(ScdmpcError):
     """The fleet could not be brought up or the lab failed."""
 
@@ -227,16 +238,16 @@ class Fleet:
                 kind, info, *_ = self.events.get(timeout=0.1)
             except queue.Empty:
                 continue
-            if kind != "progress" or not isinstance(info, dict):
-                continue
-            lost = info.get("lost") or []
-            self.last_step = int(info.get("step", 0))
-            progress(int(info.get("step", 0)), max(int(info.get("total", 1)), 1),
-                     f", lost: {', '.join(map(str, lost))}" if lost else "")
+            report = _progress_report(info) if kind == "progress" else None
+            if report is None:
+                continue  # not the lab's progress report (anyone can put on the key): ignored
+            done, total, lost = report
+            self.last_step = done
+            progress(done, total, f", lost: {', '.join(map(str, lost))}" if lost else "")
             for ident, step in kills:
                 proc = self.procs[f"agent-{ident}"]
-                if info.get("step", 0) >= step and proc.poll() is None:
-                    self.say(f"fault injection: killing agent {ident} (pid {proc.pid}) at step {info['step']}")
+                if done >= step and proc.poll() is None:
+                    self.say(f"fault injection: killing agent {ident} (pid {proc.pid}) at step {done}")
                     proc.kill()
         self.check_children()
 

@@ -4,6 +4,8 @@
   problems an agent really meets: closed-loop SCDMPC runs of the formation in which every agent is
   coupled to every other (so each local problem has M vehicles), every solve timed.
 * ``cmpc``: solve time of the central OCP for N vehicles in closed-loop CMPC runs.
+* ``solvers``: interpreted against compiled solvers (``agent/solvers.py``) on every OCP of
+  closed-loop runs, interleaved (``deploy/study/solver_bench.py``).
 * ``scaling``: ``scdmpc sim`` with both controllers on the same seeds; the ratio of the maximum
   computation time CMPC / SCDMPC (the paper's Fig. 3).
 * ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
@@ -39,7 +41,7 @@ from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos"),
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos", "solvers"),
                    help="what to measure")
     p.add_argument("--vehicles", type=int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
@@ -350,6 +352,12 @@ def bench_lab_memory(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def bench_solvers(args: argparse.Namespace) -> list[dict]:
+    from deploy.study.solver_bench import bench_solvers as run
+
+    return run(args)
+
+
 def bench_chaos(args: argparse.Namespace) -> list[dict]:
     from deploy.study.chaos import bench_chaos as run
 
@@ -367,7 +375,7 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
              "replay": bench_replay, "lab-memory": bench_lab_memory,
-             "chaos": bench_chaos}
+             "chaos": bench_chaos, "solvers": bench_solvers}
     rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")

@@ -381,3 +381,12 @@ def test_nobody_comes_near_a_dead_vehicle_in_the_issue_case(tmp_path):
     d_safe = build_config({}, []).controller.safety_distance_m
     closest = min(float(np.delete(np.hypot(*(x[:, :2] - x[3, :2]).T), 3).min()) for r in after for x in (r.states, *r.substates))
     assert closest >= d_safe - 0.01, closest
+
+
+@pytest.mark.parametrize("payload", [[], {"step": "x"}, {"step": 1.5}, {"step": -1}, {"step": 10**30}, {"step": True},
+                                     {"step": 3, "total": "9"}, {"step": 3, "lost": "1"}, {"step": 3, "lost": [None]}, "3"])
+def test_a_malformed_progress_message_is_ignored_not_a_crash(payload):
+    from deploy.fleet.launch import _progress_report
+
+    assert _progress_report(payload) is None
+    assert _progress_report({"step": 3, "total": 0, "lost": [1]}) == (3, 1, [1])
