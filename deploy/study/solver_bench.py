@@ -1,7 +1,7 @@
 """``scdmpc bench solvers``: interpreted against compiled solvers on the OCPs agents really meet.
 
 Closed-loop in-process runs (the formation and the crossing family, ``--vehicles`` x ``--seeds``,
-interpreted solvers) record every OCP solve; each recorded problem is then solved again by the
+SCDMPC and CMPC, interpreted solvers) record every OCP solve; each recorded problem is then solved again by the
 interpreted and by the compiled solver of the same problem (from the cache, compiled first if it
 is not there), in alternating order, on this process's one core. Per problem size: medians and
 p99 of both, the median of the per-problem ratios, whether iterations and solutions agree, and
@@ -42,7 +42,8 @@ def _record(cfg, scenarios) -> dict[tuple[int, int, bool], list[tuple[tuple, dic
     MultiVehicleOcp.solve = recording  # type: ignore[method-assign]
     try:
         for scenario in scenarios:
-            inprocess.simulate(scenario, cfg, "scdmpc")
+            for controller in ("scdmpc", "cmpc"):
+                inprocess.simulate(scenario, cfg, controller)
     finally:
         MultiVehicleOcp.solve = original  # type: ignore[method-assign]
     return calls
@@ -53,7 +54,7 @@ def bench_solvers(args: argparse.Namespace) -> list[dict]:
     cfg = load_config(args.config, [*args.overrides, *extra, "controller.compiled_solvers=off"])
     scenarios = [s for n in (args.vehicles or [4]) for seed in args.seeds
                  for s in (formation(n, seed, cfg), family_scenario("crossing", n, seed, cfg))]
-    print(f"solvers: recording the OCPs of {len(scenarios)} closed-loop runs", file=sys.stderr)
+    print(f"solvers: recording the OCPs of {2 * len(scenarios)} closed-loop runs", file=sys.stderr)
     calls = _record(cfg, scenarios)
     model = VehicleModel(cfg.vehicle)
     build = replace(SolverSource.from_config(cfg.controller), mode="build")
