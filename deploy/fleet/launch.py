@@ -81,6 +81,7 @@ class Fleet:
         self.reported_exits: set[str] = set()
         self.failures: list[str] = []
         self.memory: dict[str, dict[str, Any]] = {}
+        self.startup_s: dict[str, float] = {}  # seconds from the start of run() until the lab / the agents were up
         self.t0 = time.monotonic()
 
     def say(self, text: str) -> None:
@@ -185,16 +186,19 @@ class Fleet:
     def run(self, timeout_s: float, progress: Progress, kills: list[tuple[int, int]], on_started: Any = None) -> None:
         """Bring the fleet up (lab, then agents, each waited for by liveliness), start it, watch it to the end."""
         spec, keys = self.spec, self.keys
+        t0 = time.monotonic()
         self.start_lab()
         self.say(f"lab started (pid {self.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
         with open_session(session_config("client", connect=[spec.endpoint])) as session:
             self.wait_alive(session, [keys.lab_alive()], spec.cfg.lab.ready_timeout_s, "lab")
+            self.startup_s["lab"] = round(time.monotonic() - t0, 2)
             if self.foxglove_port is not None:
                 self.start_live_view(session)
             names = self.start_agents()
             tokens = [keys.agent_alive(node) for node in controller_nodes(spec.controller, spec.scenario.n)]
             self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents")
-            self.say(f"{len(names)} agent process(es) up; starting")
+            self.startup_s["agents"] = round(time.monotonic() - t0, 2)
+            self.say(f"{len(names)} agent process(es) up after {self.startup_s['agents']:.1f} s; starting")
             if on_started is not None:
                 on_started(self)
 
@@ -372,6 +376,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     summary["process_failures"] = fleet.failures
     summary["exit_statuses"] = statuses
     summary["memory_mb"] = fleet.memory
+    summary["startup_s"] = fleet.startup_s
     if error:
         summary["error"] = error
     write_json_atomic(out / "summary.json", summary)

@@ -6,7 +6,7 @@ step missed its deadline) next to every message it delivered or dropped. The rep
 the same :class:`common.metrics.RunMetrics` the lab used, rebuilds the network statistics from
 the send and delivery stamps of the recorded messages, applies the recorded netem changes, and so
 recomputes every key the lab wrote into the run's summary. Keys that only the launcher knows
-(``processes``, ``exit_statuses``, ``memory_mb``, ``process_failures``: operating-system facts about
+(``processes``, ``exit_statuses``, ``memory_mb``, ``startup_s``, ``process_failures``: operating-system facts about
 the processes) are not in the log and are listed as such.
 
 A truncated log (the lab was killed) gives a partial summary of the steps it holds, marked
@@ -40,7 +40,7 @@ from lab_sim.core import lab_summary
 from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
 from lab_sim.recorder import RECORDER_SCHEMA_VERSION
 
-LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb")
+LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb", "startup_s")
 
 
 @dataclass

@@ -62,7 +62,7 @@ def test_report_reproduces_the_runs_own_summary(which, request, tmp_path, capsys
     assert "equal to" in capsys.readouterr().out
     ours = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert compare(ours, summary) == []
-    lab_keys = set(summary) - {"processes", "process_failures", "exit_statuses", "memory_mb"}
+    lab_keys = set(summary) - {"processes", "process_failures", "exit_statuses", "memory_mb", "startup_s"}
     assert lab_keys == set(ours)
     for name in ("trajectories", "deviation", "computation", "synchronization", "delays"):
         png = tmp_path / "rep" / f"{name}.png"
