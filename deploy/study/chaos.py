@@ -103,11 +103,12 @@ def freeze_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
 
         threading.Thread(target=freezer, daemon=True).start()
 
-    run_cfg = _with(cfg, ["lab.clock=realtime", "lab.time_scale=2"])
+    # the run goes on after the formation (a run that ended during the freeze could show no rejoin)
+    run_cfg = _with(cfg, ["lab.clock=realtime", "lab.time_scale=2", "sim.stop_at_formation=false"])
     summary = run_fleet(run_cfg, formation(4, seed, run_cfg), "scdmpc", out, quiet=True, on_started=on_started)
     _, msgs = read_log(out / "run.mcap")
     late = [m.log_ns for m in msgs if isinstance(m.message, StepRecord) and m.message.deadline_missed]
-    lo, hi = window.get("stop", 0), window.get("cont", 0) + 2_000_000_000
+    lo, hi = window.get("stop", 0), window.get("cont", time.time_ns()) + 2_000_000_000
     return {"case": "freeze", "vehicles": 4, "seed": seed, "agent": agent, "step": step, "freeze_s": round(freeze_s, 1),
             "rejoins": summary["agent_rejoins"], "lost_at_end": ",".join(summary["agents_lost"]) or "-",
             "deadline_misses": summary["deadline_misses"],
