@@ -4,8 +4,9 @@ Every case is a real fleet (lab + agent processes on loopback) with one fault in
 moment (seeded: ``--seeds`` gives the campaign seed), and is judged from its summary and its log:
 
 * **kill** (simulated clock, 6-8 vehicles): SIGKILL one agent at a random step. Collisions, the smallest
-  distance of a live vehicle to the dead one after its death, whether the dead vehicle stood still
-  within 1 s, whether every other vehicle reached its goal, no process left.
+  distance of a live vehicle to the dead one after its death, how long the dead vehicle took to stand
+  still (from the start of the step it was lost in), whether every other vehicle reached its goal, no
+  process left.
 * **freeze** (real time at half speed, 4 vehicles): SIGSTOP one agent for 3-15 s, then SIGCONT. Whether
   it was lost and came back (``agent_rejoins``), nobody lost at the end, and the deadline misses outside
   the frozen window (plus 2 s to catch up).
@@ -72,13 +73,15 @@ def kill_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
     after = [r for r in records if lost_at is not None and r.step >= lost_at]
     d_dead = min((float(np.delete(np.hypot(*(x[:, :2] - x[agent, :2]).T), agent).min())
                   for r in after for x in (r.states, *r.substates)), default=float("inf"))
-    per_s = int(round(1.0 / run_cfg.controller.dt_s))
-    stopped = bool(after) and any(abs(r.end_states[agent, 3]) <= 0.01 for r in after[:per_s])
+    # from the start of the step it was lost in to the end of the first step it ends at rest
+    stop_s = next(((r.step + 1 - lost_at) * run_cfg.controller.dt_s for r in after if abs(r.end_states[agent, 3]) <= 0.01),
+                  None) if lost_at is not None else None
     at_goal = RunMetrics(run_cfg, scenario, scenario.paths(run_cfg), "scdmpc").at_goal(records[-1].end_states)
     others = bool(np.delete(at_goal, agent).all())
     return {"case": "kill", "vehicles": n, "seed": seed, "agent": agent, "step": step, "lost_at": lost_at,
             "collisions": summary["collisions"], "min_distance_to_dead_m": round(d_dead, 4),
-            "stopped_within_1s": stopped, "others_at_goal": others,
+            "stopped_after_s": None if stop_s is None else round(stop_s, 2),
+            "stopped_within_1s": stop_s is not None and stop_s <= 1.0 + 1e-9, "others_at_goal": others,
             "processes_gone": _gone([p["pid"] for p in summary["processes"]])}
 
 

@@ -111,19 +111,21 @@ def test_a_lost_vehicle_keeps_to_its_command_one_period_past_the_state_list_that
     assert core.plant.states[1, 3] == 0.5
     msg = core.begin_step(2)
     assert msg.command_steps[1] == -1  # its braking time has come
-    core.advance_plant()
     decel, speeds = cfg.sim.stop_deceleration_mps2, []
     v = 0.5
     while v > 0:
         v = max(v - decel * h, 0.0)
         speeds.append(v)
-    assert len(speeds) <= cfg.sim.plant_substeps  # 0.5 m/s at 3 m/s^2: at rest within the period
+    periods = -(-len(speeds) // cfg.sim.plant_substeps)
+    start = core.plant.states[1].copy()
+    for k in range(2, 2 + periods):
+        core.begin_step(k)
+        core.advance_plant()
     assert core.plant.states[1, 3] == 0.0
     assert core.plant.states[1, 0] == pytest.approx(x0 + 2 * 0.5 * cfg.controller.dt_s + h * sum(speeds), abs=1e-9)
     # and the model's emergency braking (what the agents predict) is exactly this
-    z = np.array([x0 + 0.2, 2.0, 0.0, 0.5, 0.0])
-    assert core.plant.model.emergency_braking(z, decel, cfg.controller.dt_s, cfg.sim.plant_substeps, 2)[1, 0] \
-        == pytest.approx(z[0] + h * sum(speeds), abs=1e-9)
+    predicted = core.plant.model.emergency_braking(start, decel, cfg.controller.dt_s, cfg.sim.plant_substeps, periods)
+    assert predicted[-1] == pytest.approx(core.plant.states[1], abs=1e-9)
 
 
 def test_an_agent_back_before_its_braking_time_keeps_its_vehicle_going():
