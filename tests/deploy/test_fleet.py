@@ -139,7 +139,11 @@ def test_killed_agent_does_not_take_the_fleet_down(tmp_path):
     truth = sorted((m.message for m in msgs if m.topic.endswith("/lab/truth")), key=lambda s: s.step)
     lost_at = next(s.step for s in truth if not s.controlled_mask()[1])
     stopped_at = next(s.step for s in truth if s.step >= lost_at and abs(s.states[1, 3]) < 1e-9)
-    assert (stopped_at - lost_at) * 0.2 <= 1.0, "its vehicle stops within 1 s"
+    cfg = build_config({}, [])
+    # one more period on its command (the others' period under way was planned against it), then braking
+    v_max = max(abs(s.states[1, 3]) for s in truth[lost_at:lost_at + 2])
+    bound_s = cfg.controller.dt_s + v_max / cfg.sim.stop_deceleration_mps2
+    assert (stopped_at - lost_at) * cfg.controller.dt_s <= bound_s + cfg.controller.dt_s, "its vehicle stops in time"
     for s in truth[lost_at:]:
         d = np.hypot(*(s.states[:, :2] - s.states[1, :2]).T)
         d[1] = np.inf
