@@ -182,3 +182,13 @@ def test_a_lab_that_cannot_open_its_router_leaves_the_folder_alone(tmp_path):
             assert proc.returncode == 2, (module, endpoint, proc.stderr)
             assert len(proc.stderr.strip().splitlines()) == 1 and "error" in proc.stderr, proc.stderr
     assert (tmp_path / "run.mcap").read_bytes() == b"an earlier log"
+
+
+def test_a_run_says_in_one_line_how_many_solvers_run_interpreted(tmp_path, capsys):
+    common = ["sim", "--controller", "cmpc", "--vehicles", "2", "--duration", "0.4"]
+    main([*common, "--out", str(tmp_path / "a"), "--set", f"controller.solver_cache_dir={tmp_path / 'empty'}"])
+    err = capsys.readouterr().err
+    assert "solvers: 1 of 1 not compiled yet" in err and "scdmpc build-solvers --vehicles 2" in err
+    assert len([x for x in err.splitlines() if x.startswith("solvers:")]) == 1
+    main([*common, "--out", str(tmp_path / "b"), "--set", "controller.compiled_solvers=off"])
+    assert "solvers:" not in capsys.readouterr().err
