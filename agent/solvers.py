@@ -162,12 +162,16 @@ class SolverSource:
         if compiler_id() is None:
             self._notice(f"no C compiler ({COMPILER}) found: solvers run interpreted (slower, same results)")
             return self._interpreted(name, plugin, nlp, opts)
-        self.cache_dir.mkdir(parents=True, exist_ok=True)
-        with open(path.with_suffix(".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building it: wait, then load its file
-            solver = self._load(path)
-            if solver is None:
-                solver = self._compile(name, plugin, nlp, opts, path)
+        try:
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+            with open(path.with_suffix(".lock"), "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building it: wait, then load its file
+                solver = self._load(path)
+                if solver is None:
+                    solver = self._compile(name, plugin, nlp, opts, path)
+        except OSError as e:
+            self._notice(f"cannot write the solver cache {self.cache_dir} ({e.strerror or e}): solvers run interpreted")
+            return self._interpreted(name, plugin, nlp, opts)
         return solver
 
     def _interpreted(self, name: str, plugin: str, nlp: dict[str, Any], opts: dict[str, Any]) -> ca.Function:

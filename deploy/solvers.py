@@ -70,12 +70,14 @@ class BuildReport:
     built: int
     seconds: float
     compiler: bool
+    failed: int = 0
 
     def line(self, cache_dir: Path) -> str:
         if not self.compiler:
             return f"solvers: no C compiler found: {self.problems - self.cached} of {self.problems} run interpreted"
-        return (f"solvers: {self.problems} compiled in {cache_dir} ({self.cached} were there, {self.built} "
-                f"compiled in {self.seconds:.0f} s)")
+        failed = f", {self.failed} failed (interpreted)" if self.failed else ""
+        return (f"solvers: {self.cached + self.built} of {self.problems} compiled in {cache_dir} ({self.cached} were "
+                f"there, {self.built} compiled in {self.seconds:.0f} s{failed})")
 
 
 def build(cfg: Config, problems: list[Problem], jobs: int, show: bool) -> BuildReport:
@@ -90,7 +92,12 @@ def build(cfg: Config, problems: list[Problem], jobs: int, show: bool) -> BuildR
     with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo)))) as pool:
         futures = [pool.submit(_compile, cfg.to_dict(), p) for p in todo]
         for done, future in enumerate(as_completed(futures), 1):
-            (m, k, _), seconds = future.result()
+            try:
+                (m, k, _), seconds = future.result()
+            except Exception as exc:  # a compiler error: that solver stays interpreted, the others go on
+                report.failed += 1
+                print(f"solvers: a compilation failed ({str(exc).strip().splitlines()[-1][:160]})", file=sys.stderr)
+                continue
             report.built += 1
             progress(done, len(todo), f"  (last: {m} vehicles, {k} slots, {seconds:.0f} s)")
     progress.close()
@@ -142,4 +149,4 @@ def cmd_build_solvers(args: argparse.Namespace) -> int:
         return EXIT_OK if not lacking else EXIT_NOT_REACHED
     report = build(cfg, problems, args.jobs, not args.quiet)
     print(report.line(source.cache_dir))
-    return EXIT_OK
+    return EXIT_OK if report.compiler and not report.failed else EXIT_NOT_REACHED

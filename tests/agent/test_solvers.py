@@ -92,3 +92,12 @@ def test_bad_jit_flags_are_refused_by_the_config_loader():
 
     with pytest.raises(ConfigError, match="solver_jit_flags"):
         build_config({}, ["controller.solver_jit_flags=-O2; rm -rf /"])
+
+
+def test_an_unwritable_cache_in_build_mode_runs_interpreted_with_one_notice(tmp_path, capsys):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    cfg = _cfg(blocked / "cache", "controller.compiled_solvers=build")
+    bank = SolverBank(VehicleModel(cfg.vehicle), cfg)
+    assert _solve(bank.get(1, 0, False)).success
+    assert bank.source.interpreted == 1 and capsys.readouterr().err.count("cannot write the solver cache") == 1
