@@ -348,10 +348,11 @@ class CommittedAgent(SingleVehicleAgent):
         s.committed, missing, void = {}, [], []
         for q in (self.id, *s.in_range):
             c = s.command_steps.get(q, s.step - 1)
-            if not s.controlled[q]:
-                # its agent is gone: the lab keeps it on the command it follows for one more period, then brakes
-                # it hard (lab_sim.plant); derived by all alike, a hard obstacle for everyone
-                s.committed[q] = self._lost_plan(q, c)
+            if not s.controlled[q] and (c < 0 or c not in self._plans.get(q, {})):
+                # its agent is gone and it follows no plan I know: the lab brakes it (lab_sim.plant; derived by all
+                # alike). One that follows a plan I know is on it to its end (at rest), as any committed plan.
+                s.committed[q] = self.model.emergency_braking(s.states[q], self.cfg.sim.stop_deceleration_mps2,
+                                                              self.dt_s, self.cfg.sim.plant_substeps, self.n_p)
                 continue
             if s.step == 0 or c < 0:
                 # nobody has planned yet, or no command reached it: it brakes (derived by all alike)
@@ -390,22 +391,6 @@ class CommittedAgent(SingleVehicleAgent):
             colour = greedy_colouring(s.conflicts, component)
             s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
             s.cluster, s.higher = (self.id,), ()
-
-    def _lost_plan(self, q: int, c: int) -> np.ndarray:
-        """What lost vehicle q does: its command's plan up to the next state list if it still follows one (c >= 0)
-        and I know that plan, then the lab's emergency braking (the lab names the braking time one period after
-        the first state list that shows q uncontrolled, so a lost vehicle that still follows a command is in
-        that first step)."""
-        s, sim = self.s, self.cfg.sim
-        start, head = s.states[q], np.empty((0, s.states.shape[1]))  # braking from where it is, or ...
-        prev = self._plans.get(q, {}).get(c) if c >= 0 else None
-        if prev is not None:
-            plan = shifted_committed(prev, s.step - c)
-            if len(plan) > 1 and np.hypot(*(plan[0, :2] - start[:2])) <= self.cfg.controller.plan_tolerance_m:
-                start, head = plan[1], plan[:1]  # ... after one more period of its command's plan
-        rest = self.model.emergency_braking(start, sim.stop_deceleration_mps2, self.dt_s, sim.plant_substeps,
-                                            self.n_p - len(head))
-        return np.vstack([head, rest])
 
     def _not_taken(self, q: int) -> bool:
         """Vehicle q committed a new plan in the previous step, and the state list says it follows an older

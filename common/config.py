@@ -160,9 +160,8 @@ class SimConfig:
                            hi=86400.0)
     plant_substeps: int = _f(10, "1", "plant integration sub-steps per controller period (50 Hz at 0.2 s)", lo=1)
     command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0, hi=60.0)
-    stop_deceleration_mps2: float = _f(0.64, "m/s^2", "braking of a vehicle whose agent is gone, from one period after "
-                                       "the state list that shows it (default: vehicle.max_acceleration_mps2, which every "
-                                       "vehicle behind it can match; a harder stop can leave a close follower no room)",
+    stop_deceleration_mps2: float = _f(0.64, "m/s^2", "braking of a vehicle whose agent is gone and that follows no "
+                                       "valid command (one that follows a command drives it to its end, at rest)",
                                        lo=0.01, hi=50.0)
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
     timing: str = _f("auto", "-", "in-process runs: ideal (no network, each controller's computation measured), modelled "

@@ -181,8 +181,8 @@ class LabCore:
         return True
 
     def agent_lost(self, node: Node) -> bool:
-        """Agent ``node`` is gone: its vehicle(s) take no command from now on and brake one period after the first
-        state list that shows them uncontrolled (:meth:`begin_step`). True if it was alive until now."""
+        """Agent ``node`` is gone: its vehicle(s) take no command from now on and follow the agreed plan they
+        follow to its end, at rest (:class:`Plant`). True if it was alive until now."""
         if node not in self.alive:
             return False
         self.alive.discard(node)
@@ -209,10 +209,6 @@ class LabCore:
         self._step_states = self.plant.states.copy()
         controlled = np.array([0 if any(j in self.vehicles_of(a) for a in self.lost) else 1 for j in range(self.n)],
                               dtype=np.uint8)
-        for j in np.flatnonzero(controlled == 0):
-            # the others learn it now; their next period is fixed, so the vehicle keeps to the plan they knew
-            # it on until then, and brakes after (``brake_at`` keeps the earliest time)
-            self.plant.brake_at(int(j), (step + 1) * self.dt_ns)
         return VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self._step_states,
                              controlled=controlled, command_steps=self.plant.following(step * self.dt_ns))
 

@@ -8,13 +8,13 @@ command has arrived for ``command_timeout_s`` (or the sequence ran out), it brak
 acceleration limit with the steering held.
 
 A vehicle whose agent is gone (:meth:`Plant.lose`, the lab's reaction to a dead agent) takes no command from
-then on. It goes on with the command it follows until the lab names a braking time
-(:meth:`Plant.brake_at`: the end of the period after the first state list that shows it uncontrolled), then
-drops it and brakes at ``stop_deceleration_mps2`` with the steering held
-(:meth:`VehicleModel.emergency_braking`, which every agent uses to predict it). So every other vehicle
-meets it on the plan it was known to follow up to the first moment the others can change their own
-plans (their next period is fixed), and on a braking they all predict alike after it. A lost vehicle with no
-command to follow brakes at ``stop_deceleration_mps2`` at once.
+then on and follows the one it follows to its end, whatever the timeout: that plan was agreed with and
+checked against every other vehicle's, and it ends at rest (every committed plan does), so every other
+vehicle meets the vehicle exactly where the plans they keep to were made for. (Stopping it sooner is not
+safe: a follower planned against that plan, and kept near its own plan by its tube, ran into a dead
+vehicle that braked, docs/reliability.md.) A lost vehicle with no valid command brakes at
+``stop_deceleration_mps2`` with the steering held (:meth:`VehicleModel.emergency_braking`, which every agent
+uses to predict it).
 Pure: time is passed in, nothing is read or written.
 """
 
@@ -24,8 +24,6 @@ import numpy as np
 
 from common.messages import Command
 from common.model import SPEED, STEER, VehicleModel, brake_speed
-
-NEVER_NS = np.iinfo(np.int64).max
 
 
 class Plant:
@@ -42,24 +40,20 @@ class Plant:
         self.received_ns = np.full(len(starts), -1, dtype=np.int64)
         self.stopped = np.zeros(len(starts), dtype=bool)
         self.lost = np.zeros(len(starts), dtype=bool)
-        self.brake_from_ns = np.full(len(starts), NEVER_NS, dtype=np.int64)
+        self.t_ns = 0  # integrated up to here
         self.stop_decel = stop_deceleration_mps2 or model.params.max_acceleration_mps2
 
     def lose(self, j: int) -> None:
-        """Vehicle j's agent is gone: it takes no command from now on, and goes on with the one it follows
-        until :meth:`brake_at`'s time."""
+        """Vehicle j's agent is gone: it takes no command from now on, and follows the one it follows (if that is
+        still valid at the plant's time) to its end."""
+        if self.following(self.t_ns)[j] < 0:  # (before it counts as lost: the timeout applies to this check)
+            self.commands[j] = None
         self.lost[j] = True
-
-    def brake_at(self, j: int, t_ns: int) -> None:
-        """Lost vehicle j drops its command at t_ns (if still following one) and brakes."""
-        if self.lost[j]:
-            self.brake_from_ns[j] = min(self.brake_from_ns[j], t_ns)
 
     def release(self, j: int) -> None:
         """Vehicle j takes commands again (its agent is back); it goes on with what it was doing until one
-        arrives."""
+        arrives (the command timeout applies again)."""
         self.lost[j] = False
-        self.brake_from_ns[j] = NEVER_NS
 
     @property
     def n(self) -> int:
@@ -83,7 +77,7 @@ class Plant:
         """(N,) int64: the step of the command each vehicle follows at t_ns (-1: none, it brakes by itself)."""
         out = np.full(self.n, -1, dtype=np.int64)
         for j, cmd in enumerate(self.commands):
-            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns and t_ns < self.brake_from_ns[j] \
+            if cmd is not None and (self.lost[j] or t_ns - self.received_ns[j] <= self.timeout_ns) \
                     and 0 <= (t_ns - cmd.start_time_ns) // cmd.dt_ns < len(cmd.inputs):
                 out[j] = cmd.step
         return out
@@ -92,10 +86,8 @@ class Plant:
         u = np.empty((self.n, 2))
         lo, hi = self.model.input_lower, self.model.input_upper
         for j, cmd in enumerate(self.commands):
-            if t_ns >= self.brake_from_ns[j]:
-                self.commands[j] = cmd = None  # lost, and its time to brake has come
             k = -1
-            if cmd is not None and t_ns - self.received_ns[j] <= self.timeout_ns:
+            if cmd is not None and (self.lost[j] or t_ns - self.received_ns[j] <= self.timeout_ns):
                 k = int((t_ns - cmd.start_time_ns) // cmd.dt_ns)
             if cmd is not None and 0 <= k < len(cmd.inputs):
                 u[j] = np.clip(cmd.inputs[k], lo, hi)
@@ -119,4 +111,5 @@ class Plant:
             self.states = np.column_stack([poses, u])
             t += h_ns
             out.append(self.states.copy())
+        self.t_ns = t
         return out

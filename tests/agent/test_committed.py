@@ -359,40 +359,87 @@ def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypa
     assert summary["reached_formation"] and summary["collisions"] == 0
 
 
-def test_a_lost_vehicle_is_predicted_exactly_as_the_lab_moves_it():
-    """Agent 1 dies after step K-1: state list K shows its vehicle uncontrolled, still on its command. Agent 0's
-    prediction of it (its plan of step K-1 for one period, then the lab's emergency braking) is the trajectory the
-    plant then drives, over the whole horizon; and it is a plan agent 0's new plans keep the safety distance to."""
-    from deploy.inprocess import InProcessBus
+class _Harness:
+    """A lab core and committed agents, stepped in-process; an agent can die between two steps."""
 
-    sc, (a0, a1) = _two_agents(CFG)
-    core = LabCore(CFG, sc, "scdmpc")
-    for a in (a0, a1):
-        core.agent_up(a.node)
+    def __init__(self, cfg, sc):
+        from agent.protocol import SolverBank
 
-    def step(k, bus):
-        msg = core.begin_step(k)
-        results, _ = bus.run_step(msg)
+        bank = SolverBank.for_fleet(cfg, sc.n)
+        self.agents = [CommittedAgent(i, sc.paths(cfg), cfg, bank) for i in range(sc.n)]
+        self.core = LabCore(cfg, sc, "scdmpc")
+        for a in self.agents:
+            self.core.agent_up(a.node)
+        self.min_distance = np.inf
+
+    def step(self, k):
+        from deploy.inprocess import InProcessBus
+
+        msg = self.core.begin_step(k)
+        alive = [a for a in self.agents if a.node in self.core.alive]
+        results, _ = InProcessBus(alive).run_step(msg)
         for r in results:
             for cmd in r.commands:
-                core.apply_command(cmd, msg.sim_time_ns)
-        core.finish_step(core.advance_plant(), step_compute_ms=0.0)
+                self.core.apply_command(cmd, msg.sim_time_ns)
+        for x in self.core.advance_plant():
+            self.min_distance = min(self.min_distance, float(np.hypot(*(x[0, :2] - x[1, :2]))))
+        self.core.finish_step([], step_compute_ms=0.0)
 
-    both = InProcessBus([a0, a1])
+
+def test_a_lost_vehicle_is_predicted_exactly_as_the_lab_moves_it():
+    """Agent 1 dies after step K-1: state list K shows its vehicle uncontrolled, still on its command. Agent 0's
+    prediction of it (its committed plan: the plan of step K-1, to its end at rest) is the trajectory the plant then
+    drives, over the whole horizon; and it is a plan agent 0's new plans keep the safety distance to."""
+    h = _Harness(CFG, family_scenario("corridor", 2, 1, CFG))
+    a0, a1 = h.agents
     kill = 6
     for k in range(kill):
-        step(k, both)
-    assert core.plant.states[1, SPEED] > 0.3  # it is moving when it dies
-    core.agent_lost(a1.node)
-    alone = InProcessBus([a0])
+        h.step(k)
+    assert h.core.plant.states[1, SPEED] > 0.3  # it is moving when it dies
+    h.core.agent_lost(a1.node)
     actual = []
     for k in range(kill, kill + CFG.controller.horizon_steps + 1):
-        actual.append(core.plant.states[1].copy())
-        step(k, alone)
+        actual.append(h.core.plant.states[1].copy())
+        h.step(k)
         if k == kill:
             predicted = a0.s.committed[1]
             assert not a0.s.controlled[1] and a0.s.command_steps[1] == kill - 1
             assert any(q == 1 for q, _ in a0._constraints())
     actual = np.array(actual)
     assert np.abs(predicted[:, :2] - actual[:, :2]).max() < 1e-3
-    assert actual[-1, SPEED] == 0.0 and actual[2, SPEED] < actual[1, SPEED]  # it braked after one period
+    assert actual[-1, SPEED] == 0.0  # at rest at the end of its plan
+
+
+@pytest.mark.parametrize("brake_at_once", [False, True])
+def test_a_follower_close_behind_a_dying_vehicle_keeps_its_distance_unless_the_dead_one_leaves_its_plan(
+        brake_at_once, monkeypatch):
+    """Vehicle 0 follows vehicle 1 on one line (d_safe and one period of travel apart); agent 1 dies at speed. On
+    its plan to the end (the lab's rule) the follower keeps d_safe (less 1 cm); braking at once at the vehicles' own
+    limit (the rule before) the follower, kept near its own plan by its tube, holds that plan and runs into it: the
+    test checks the argument both ways."""
+    from lab_sim.plant import Plant
+
+    if brake_at_once:
+        lose = Plant.lose
+
+        def lose_and_brake(self, j):
+            lose(self, j)
+            self.commands[j] = None
+
+        monkeypatch.setattr(Plant, "lose", lose_and_brake)
+    cfg = CFG
+    d_safe = cfg.controller.safety_distance_m
+    sc = Scenario((4.0, 2.0), ((0.4, 1.0, 0.0), (0.4 + d_safe + 0.03, 1.0, 0.0)),
+                  ((3.3, 1.0, 0.0), (3.3 + d_safe + 0.1, 1.0, 0.0)), 0.0, 1, "test")
+    h = _Harness(cfg, sc)
+    k = 0
+    while h.core.plant.states[0, SPEED] < 0.45:  # both up to speed, one behind the other
+        h.step(k)
+        k += 1
+    gap = float(np.hypot(*(h.core.plant.states[0, :2] - h.core.plant.states[1, :2])))
+    assert gap < d_safe + 0.15, "the follower is close behind (d_safe and one period of travel)"
+    h.core.agent_lost(h.agents[1].node)
+    for j in range(k, k + 2 * cfg.controller.horizon_steps):
+        h.step(j)
+    assert h.core.plant.states[1, SPEED] == 0.0
+    assert (h.min_distance >= d_safe - 0.01) == (not brake_at_once), h.min_distance

@@ -140,10 +140,8 @@ def test_killed_agent_does_not_take_the_fleet_down(tmp_path):
     lost_at = next(s.step for s in truth if not s.controlled_mask()[1])
     stopped_at = next(s.step for s in truth if s.step >= lost_at and abs(s.states[1, 3]) < 1e-9)
     cfg = build_config({}, [])
-    # one more period on its command (the others' period under way was planned against it), then braking
-    v_max = max(abs(s.states[1, 3]) for s in truth[lost_at:lost_at + 2])
-    bound_s = cfg.controller.dt_s + v_max / cfg.sim.stop_deceleration_mps2
-    assert (stopped_at - lost_at) * cfg.controller.dt_s <= bound_s + cfg.controller.dt_s, "its vehicle stops in time"
+    # on its last command's plan, which ends at rest within the horizon
+    assert stopped_at - lost_at <= cfg.controller.horizon_steps + 1, "its vehicle stops by the end of its plan"
     for s in truth[lost_at:]:
         d = np.hypot(*(s.states[:, :2] - s.states[1, :2]).T)
         d[1] = np.inf

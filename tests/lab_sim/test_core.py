@@ -94,23 +94,22 @@ def test_a_lost_agent_is_uncontrolled_and_its_vehicle_brakes():
     assert core.all_gone
 
 
-def test_a_lost_vehicle_keeps_to_its_command_one_period_past_the_state_list_that_shows_it_then_brakes_hard():
-    """Closed form: 0.5 m/s straight on over steps 0 and 1 (lost during step 0, shown uncontrolled in state list
-    1), then from the start of step 2 the speed falls by decel * h every sub-step, to rest."""
+def test_a_lost_vehicle_follows_its_command_to_its_end_then_brakes_and_one_without_a_valid_command_brakes_at_once():
+    """Closed form: a lost vehicle ignores the command timeout (1 s = 5 periods) and drives its whole command (N_P
+    periods at 0.5 m/s), refusing new commands; then its speed falls by decel * h every sub-step, to rest."""
     core = _core()
     cfg, h = core.cfg, core.cfg.controller.dt_s / core.cfg.sim.plant_substeps
     core.begin_step(0)
     core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
-    core.agent_lost(Node.agent(1))  # mid-step 0: the state list of step 0 said controlled
     x0 = core.plant.states[1, 0]
-    core.advance_plant()
-    msg = core.begin_step(1)
-    assert not msg.controlled_mask()[1] and msg.command_steps[1] == 0  # still on its command
-    core.advance_plant()
-    assert core.plant.states[1, 0] == pytest.approx(x0 + 2 * 0.5 * cfg.controller.dt_s, abs=1e-9)
-    assert core.plant.states[1, 3] == 0.5
-    msg = core.begin_step(2)
-    assert msg.command_steps[1] == -1  # its braking time has come
+    core.agent_lost(Node.agent(1))  # mid-step 0: the state list of step 0 said controlled
+    for k in range(N_P):
+        core.advance_plant()
+        msg = core.begin_step(k + 1)
+        assert not msg.controlled_mask()[1]
+        assert msg.command_steps[1] == (0 if k + 1 < N_P else -1)  # on its command to its end
+        assert not core.apply_command(_command(1, 1, k + 1, 0.8, (k + 1) * DT_NS), (k + 1) * DT_NS)
+    assert core.plant.states[1, 0] == pytest.approx(x0 + N_P * 0.5 * cfg.controller.dt_s, abs=1e-9)
     decel, speeds = cfg.sim.stop_deceleration_mps2, []
     v = 0.5
     while v > 0:
@@ -118,14 +117,23 @@ def test_a_lost_vehicle_keeps_to_its_command_one_period_past_the_state_list_that
         speeds.append(v)
     periods = -(-len(speeds) // cfg.sim.plant_substeps)
     start = core.plant.states[1].copy()
-    for k in range(2, 2 + periods):
+    for k in range(N_P, N_P + periods):
         core.begin_step(k)
         core.advance_plant()
     assert core.plant.states[1, 3] == 0.0
-    assert core.plant.states[1, 0] == pytest.approx(x0 + 2 * 0.5 * cfg.controller.dt_s + h * sum(speeds), abs=1e-9)
-    # and the model's emergency braking (what the agents predict) is exactly this
+    assert core.plant.states[1, 0] == pytest.approx(start[0] + h * sum(speeds), abs=1e-9)
+    # the model's emergency braking (what the agents predict for a lost vehicle without a plan) is exactly this
     predicted = core.plant.model.emergency_braking(start, decel, cfg.controller.dt_s, cfg.sim.plant_substeps, periods)
     assert predicted[-1] == pytest.approx(core.plant.states[1], abs=1e-9)
+    # a vehicle whose command had timed out when its agent died brakes at once
+    core = _core()
+    core.begin_step(0)
+    core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
+    for k in range(6):  # 1.2 s > the 1 s timeout
+        core.begin_step(k)
+        core.advance_plant()
+    core.agent_lost(Node.agent(1))
+    assert core.begin_step(6).command_steps[1] == -1 and core.plant.commands[1] is None
 
 
 def test_an_agent_back_before_its_braking_time_keeps_its_vehicle_going():
