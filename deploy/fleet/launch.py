@@ -6,7 +6,7 @@ agent's token (liveliness, never sleeps), tells the lab to start, shows progress
 lab is done, stops every process and writes ``DIR/summary.json``. Every exit path (the end, a
 crashed lab, a timeout, Ctrl-C, an exception) goes through :meth:`Fleet.shutdown`: SIGTERM, then
 SIGKILL after a grace period, so no process is left behind. A crashed agent is reported and the
-run goes on (the lab stops its vehicle). Per-process logs go to ``DIR/logs/``.
+run goes on (its vehicle drives its agreed plan to its end, at rest). Per-process logs go to ``DIR/logs/``.
 """
 
 from __future__ import annotations
