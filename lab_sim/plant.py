@@ -52,8 +52,11 @@ class Plant:
 
     def release(self, j: int) -> None:
         """Vehicle j takes commands again (its agent is back); it goes on with what it was doing until one
-        arrives (the command timeout applies again)."""
+        arrives (the command timeout applies again, counted from now: the plan it drives stays the one everyone
+        knows it on until the next state list)."""
         self.lost[j] = False
+        if self.commands[j] is not None:
+            self.received_ns[j] = self.t_ns
 
     @property
     def n(self) -> int:

@@ -146,6 +146,16 @@ def test_an_agent_back_before_its_braking_time_keeps_its_vehicle_going():
     assert core.agent_up(Node.agent(1))  # back within the period
     core.advance_plant()
     assert core.begin_step(2).command_steps[1] == 0 and core.plant.states[1, 3] == 0.5
+    # back after the timeout: still on its command (the timeout counts from its return) until a new one comes
+    core = _core()
+    core.begin_step(0)
+    core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
+    core.agent_lost(Node.agent(1))
+    for k in range(7):  # 1.4 s > the 1 s timeout
+        core.begin_step(k)
+        core.advance_plant()
+    assert core.agent_up(Node.agent(1))
+    assert core.begin_step(7).command_steps[1] == 0 and core.plant.states[1, 3] == 0.5
 
 
 def test_the_central_controller_answers_for_every_vehicle():
