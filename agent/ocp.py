@@ -88,7 +88,7 @@ class MultiVehicleOcp:
 
     def __init__(self, model: VehicleModel, cfg: ControllerConfig, n_vehicles: int,
                  pairs: list[tuple[int, int]] | None = None, n_obstacles: int = 0, solver: str | None = None,
-                 tube: bool = False, source: SolverSource | None = None):
+                 tube: bool = False, source: SolverSource | None = None, descriptor: str | None = None):
         self.model = model
         # committed variant: every vehicle keeps within a tube around a given trajectory, and avoids every
         # obstacle (not only vehicle 0, as in the local OCP of the paper variant)
@@ -106,7 +106,18 @@ class MultiVehicleOcp:
             choice = "ipopt" if tube or n_vehicles > cfg.solver_fatrop_max_vehicles else "fatrop"
         self.solver_name = choice
         self.source = source or SolverSource("off")
-        self._build()
+        # ``descriptor``: the problem's name in the solver cache; a compiled solver found by it comes with the
+        # bounds, so the expressions need not be built at all (agent/solvers.py)
+        ready = self.source.by_descriptor(descriptor) if descriptor else None
+        if ready is not None:
+            self._solver, bounds = ready
+            self._lbw, self._ubw, self._lbg, self._ubg = (bounds[k] for k in ("lbw", "ubw", "lbg", "ubg"))
+            self.n_w = int(self._lbw.size)
+        else:
+            self._build()
+            if descriptor:
+                self.source.remember(descriptor, {"lbw": self._lbw, "ubw": self._ubw, "lbg": self._lbg, "ubg": self._ubg})
+        self._index_maps()
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
 
     # -- construction -----------------------------------------------------------------------
@@ -251,7 +262,10 @@ class MultiVehicleOcp:
             self._solver = self.source.nlpsol("local_ocp", "ipopt", nlp, opts)
         else:
             raise ValueError(f"unknown solver {self.solver_name!r}")
-        # index maps to unpack the stage-ordered decision vector
+
+    def _index_maps(self) -> None:
+        """Where each state, input and slack sits in the stage-ordered decision vector."""
+        m, n_p, k_obs = self.m, self.np_, self.k_obs
         stage = STATE_DIM * m + INPUT_DIM * m + k_obs
         self._z_index = np.array([[k * stage + STATE_DIM * j + e for e in range(STATE_DIM)] for k in range(n_p + 1)
                                   for j in range(m)]).reshape(n_p + 1, m, STATE_DIM)

@@ -88,9 +88,9 @@ class SolverBank:
             slots = self.slots(m, tube)  # as many solvers to build at start-up (agents are ready sooner)
         key = (m, slots, tube)
         if key not in self._ocps:
-            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube, source=self.source)
-            if self.source.mode == "build":
-                self.source.remember(self.descriptor(*key))
+            descriptor = self.descriptor(*key) if self.source.mode != "off" else None
+            ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube, source=self.source,
+                                  descriptor=descriptor)
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
             self._ocps[key] = ocp

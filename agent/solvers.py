@@ -10,7 +10,12 @@ nothing unpacked).
 A solver's cache key is the SHA-256 of everything that makes it what it is: the casadi version,
 the NLP itself (its serialized expression graph: every dimension and every setting that enters the
 problem), the solver plugin and its options, the compiler, its version and flags, and the CPU. Any
-change gives a new key; nothing is ever looked up by name.
+change gives a new key; nothing is ever looked up by name. Computing it needs the problem's
+expressions, which take seconds to build for an agent's solvers, so each problem also has a cheap
+name (:func:`problem_descriptor`: its construction inputs and the code that builds it):
+``DESCRIPTOR.key`` holds the exact key and ``DESCRIPTOR.npz`` the problem's bounds, and a process
+that finds both loads the solver without building anything. They are written when a solver comes
+from the cache or the compiler; a stale descriptor costs one exact lookup, never a compilation.
 
 :class:`SolverSource` is what the OCPs ask for a solver (``controller.compiled_solvers``):
 
@@ -30,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
+import io
 import json
 import os
 import platform
@@ -43,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 from common.errors import ConfigError
 from common.files import write_atomic
@@ -116,7 +123,7 @@ class SolverSource:
     loaded: int = 0  # solvers loaded compiled from the cache
     built: int = 0  # solvers compiled now
     interpreted: int = 0  # solvers built interpreted (mode off, not cached, or no compiler)
-    last_key: str | None = None  # the exact key of the last solver asked for
+    last_cached: str | None = None  # the key of the last solver asked for, if it came compiled (cache or compiler)
     _pruned: bool = False
     build_s: float = 0.0  # seconds spent compiling
     notices: list[str] = field(default_factory=list)
@@ -135,27 +142,56 @@ class SolverSource:
     def path(self, key: str) -> Path:
         return self.cache_dir / f"{key}.casadi"
 
-    def remember(self, descriptor: str) -> None:
-        """Name the solver just compiled or loaded (``last_key``) by its problem's descriptor."""
-        if self.last_key is not None and self.path(self.last_key).is_file():
-            write_atomic(self.cache_dir / f"{descriptor}.key", self.last_key)
+    def remember(self, descriptor: str, arrays: dict[str, np.ndarray]) -> None:
+        """Name the solver just loaded from the cache or compiled by its problem's descriptor, with the arrays the
+        OCP needs besides it (its bounds): a later process gets both by :meth:`by_descriptor` without building
+        the problem's expressions. The ``.key`` file is written last: it is what makes the entry exist."""
+        if self.last_cached is None:
+            return
+        try:
+            buf = io.BytesIO()
+            np.savez(buf, **arrays)
+            write_atomic(self.cache_dir / f"{descriptor}.npz", buf.getvalue())
+            write_atomic(self.cache_dir / f"{descriptor}.key", self.last_cached)
+        except OSError:
+            pass  # a read-only cache: the exact lookup still works, only slower
 
-    def holds(self, descriptor: str) -> bool:
-        """Whether the cache holds the compiled solver of the problem named ``descriptor`` (no expressions built)."""
+    def _entry(self, descriptor: str) -> tuple[str, Path] | None:
         try:
             key = (self.cache_dir / f"{descriptor}.key").read_text().strip()
         except OSError:
-            return False
-        return self.path(key).is_file()
+            return None
+        npz = self.cache_dir / f"{descriptor}.npz"
+        return (key, npz) if self.path(key).is_file() and npz.is_file() else None
+
+    def holds(self, descriptor: str) -> bool:
+        """Whether the cache holds the compiled solver of the problem named ``descriptor`` (no expressions built)."""
+        return self._entry(descriptor) is not None
+
+    def by_descriptor(self, descriptor: str) -> tuple[ca.Function, dict[str, np.ndarray]] | None:
+        """The compiled solver and the arrays of the problem named ``descriptor``, or None (mode off, not there,
+        or it does not load: then the caller builds the problem)."""
+        entry = self._entry(descriptor) if self.mode != "off" else None
+        if entry is None:
+            return None
+        try:
+            with np.load(entry[1]) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError):
+            return None
+        solver = self._load(self.path(entry[0]))
+        return None if solver is None else (solver, arrays)
 
     def nlpsol(self, name: str, plugin: str, nlp: dict[str, Any], opts: dict[str, Any]) -> ca.Function:
         """The solver ``ca.nlpsol(name, plugin, nlp, opts)``, compiled where the mode and the cache allow."""
         if self.mode == "off":
             return self._interpreted(name, plugin, nlp, opts)
-        self.last_key = key = solver_key(plugin, nlp, opts, self.flags)
+        self.last_cached = None
+        key = solver_key(plugin, nlp, opts, self.flags)
         path = self.path(key)
         solver = self._load(path)
         if solver is not None:
+            self.last_cached = key
             return solver
         if self.mode == "cached":
             return self._interpreted(name, plugin, nlp, opts)
@@ -169,6 +205,7 @@ class SolverSource:
                 solver = self._load(path)
                 if solver is None:
                     solver = self._compile(name, plugin, nlp, opts, path)
+            self.last_cached = key
         except OSError as e:
             self._notice(f"cannot write the solver cache {self.cache_dir} ({e.strerror or e}): solvers run interpreted")
             return self._interpreted(name, plugin, nlp, opts)

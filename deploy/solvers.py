@@ -45,15 +45,9 @@ def missing(cfg: Config, problems: list[Problem]) -> list[Problem]:
     unknown = [p for p in problems if not bank.cached(*p)]
     if not unknown or not any(bank.source.cache_dir.glob("*.casadi")):
         return unknown
-    out = []
     for problem in unknown:  # a setting that does not enter the problem changed its descriptor: look it up exactly
-        exact = _bank(cfg, "cached")
-        exact.get(*problem)
-        if exact.source.loaded:
-            exact.source.remember(exact.descriptor(*problem))
-        else:
-            out.append(problem)
-    return out
+        _bank(cfg, "cached").get(*problem)  # (names it by its descriptor if the cache holds it)
+    return [p for p in unknown if not bank.cached(*p)]
 
 
 def _compile(cfg_dict: dict, problem: Problem) -> tuple[Problem, float]:
