@@ -101,3 +101,16 @@ def test_an_unwritable_cache_in_build_mode_runs_interpreted_with_one_notice(tmp_
     bank = SolverBank(VehicleModel(cfg.vehicle), cfg)
     assert _solve(bank.get(1, 0, False)).success
     assert bank.source.interpreted == 1 and capsys.readouterr().err.count("cannot write the solver cache") == 1
+
+
+def test_a_cached_solver_is_loaded_by_its_descriptor_without_building_the_problem(cache, monkeypatch):
+    cfg = _cfg(cache)
+    reference = _solve(MultiVehicleOcp(VehicleModel(cfg.vehicle), cfg.controller, 1, None, 0))
+
+    def no_build(self):
+        raise AssertionError("the problem's expressions were built")
+
+    monkeypatch.setattr(MultiVehicleOcp, "_build", no_build)
+    ocp = SolverBank(VehicleModel(cfg.vehicle), cfg).get(1, 0, False)
+    res = _solve(ocp)
+    assert res.iterations == reference.iterations and np.abs(res.states - reference.states).max() < 1e-9
