@@ -159,7 +159,9 @@ class SimConfig:
     duration_s: float = _f(40.0, "s", "simulated time of a run (it ends earlier once in formation)", lo=0.01,
                            hi=86400.0)
     plant_substeps: int = _f(10, "1", "plant integration sub-steps per controller period (50 Hz at 0.2 s)", lo=1)
-    command_timeout_s: float = _f(1.0, "s", "a vehicle with no valid command for this long stops", lo=0.0, hi=60.0)
+    command_timeout_s: float = _f(3.0, "s", "a vehicle with no new command for this long brakes (committed variant: at "
+                                  "least the plans' length, horizon_steps x dt_s, so that it drives its last plan, which "
+                                  "ends at rest and which everyone keeps to, to its end)", lo=0.0, hi=60.0)
     stop_deceleration_mps2: float = _f(0.64, "m/s^2", "braking of a vehicle whose agent is gone and that follows no "
                                        "valid command (one that follows a command drives it to its end, at rest)",
                                        lo=0.01, hi=50.0)
@@ -410,6 +412,11 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError("scenario.reference_speed_mps must not exceed vehicle.max_speed_mps")
     if cfg.coupling.radius_m > cfg.coupling.obstacle_radius_m:
         raise ConfigError("coupling.radius_m must not exceed coupling.obstacle_radius_m")
+    plan_s = cfg.controller.horizon_steps * cfg.controller.dt_s
+    if cfg.controller.variant == "committed" and cfg.sim.command_timeout_s < plan_s - 1e-9:
+        raise ConfigError(f"sim.command_timeout_s ({cfg.sim.command_timeout_s:g} s) is shorter than the plans "
+                          f"(controller.horizon_steps x dt_s = {plan_s:g} s): a vehicle whose commands stop would brake "
+                          f"off the plan the others keep to; set it to at least {plan_s:g}")
     flags = cfg.controller.solver_jit_flags.split()
     if not flags or not all(re.fullmatch(r"-[A-Za-z0-9_=.,+-]+", f) for f in flags):
         raise ConfigError(f"controller.solver_jit_flags: expected compiler options such as '-O2' or '-O3 -march=native', "

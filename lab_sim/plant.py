@@ -5,7 +5,8 @@ A vehicle follows the input sequence of its latest valid :class:`Command` (input
 arrives after its first period (``start_time_ns + dt_ns``) is late and refused: the vehicle goes
 on with the command it follows, so it is always on one whole plan, never on a mix of two. When no valid
 command has arrived for ``command_timeout_s`` (or the sequence ran out), it brakes to a stop at the
-acceleration limit with the steering held.
+acceleration limit with the steering held (the committed variant's config requires a timeout of at least
+the plans' length: they end at rest, and everyone keeps to them).
 
 A vehicle whose agent is gone (:meth:`Plant.lose`, the lab's reaction to a dead agent) takes no command from
 then on and follows the one it follows to its end, whatever the timeout: that plan was agreed with and

@@ -371,6 +371,7 @@ class _Harness:
         for a in self.agents:
             self.core.agent_up(a.node)
         self.min_distance = np.inf
+        self.drop_commands_of: tuple[int, int] | None = None  # (vehicle, from step): its commands never arrive
 
     def step(self, k):
         from deploy.inprocess import InProcessBus
@@ -380,7 +381,9 @@ class _Harness:
         results, _ = InProcessBus(alive).run_step(msg)
         for r in results:
             for cmd in r.commands:
-                self.core.apply_command(cmd, msg.sim_time_ns)
+                if self.drop_commands_of is None or (cmd.vehicle_id, k >= self.drop_commands_of[1]) != \
+                        (self.drop_commands_of[0], True):
+                    self.core.apply_command(cmd, msg.sim_time_ns)
         for x in self.core.advance_plant():
             self.min_distance = min(self.min_distance, float(np.hypot(*(x[0, :2] - x[1, :2]))))
         self.core.finish_step([], step_compute_ms=0.0)
@@ -443,3 +446,25 @@ def test_a_follower_close_behind_a_dying_vehicle_keeps_its_distance_unless_the_d
         h.step(j)
     assert h.core.plant.states[1, SPEED] == 0.0
     assert (h.min_distance >= d_safe - 0.01) == (not brake_at_once), h.min_distance
+
+
+@pytest.mark.parametrize("timeout_s, safe", [(None, True), (1.0, False)])
+def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_its_distance(timeout_s, safe):
+    """Vehicle 1's commands stop arriving (its WiFi) while a follower is close behind. With the default timeout (the
+    plans' length) it drives its last plan to its end, at rest, and the follower keeps d_safe; braking after 1 s
+    (the old default, now refused by the config loader for this variant) leaves that plan and the follower comes
+    within the footprint."""
+    cfg = build_config({}, [])
+    if timeout_s is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, sim=replace(cfg.sim, command_timeout_s=timeout_s))  # past the loader's check
+    d_safe = cfg.controller.safety_distance_m
+    sc = Scenario((4.0, 2.0), ((0.4, 1.0, 0.0), (0.4 + d_safe + 0.03, 1.0, 0.0)),
+                  ((3.3, 1.0, 0.0), (3.3 + d_safe + 0.1, 1.0, 0.0)), 0.0, 1, "test")
+    h = _Harness(cfg, sc)
+    h.drop_commands_of = (1, 6)  # from step 6 on
+    for k in range(25):
+        h.step(k)
+    assert h.core.plant.states[1, SPEED] == 0.0
+    assert (h.min_distance >= d_safe - 0.01) == safe, h.min_distance

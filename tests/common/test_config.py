@@ -55,3 +55,10 @@ def test_describe_documents_every_field_and_is_valid_toml():
         for name in section:
             assert f"\n{name} = " in text or (section_name, name) == ("network", "links")
     assert "[network.links]" in text
+
+
+def test_a_command_timeout_shorter_than_the_committed_plans_is_refused():
+    with pytest.raises(ConfigError, match="command_timeout_s"):
+        build_config({}, ["sim.command_timeout_s=1.0"])
+    build_config({}, ["sim.command_timeout_s=1.0", "controller.variant=paper"])  # its plans need not end at rest
+    build_config({}, ["controller.horizon_steps=10", "sim.command_timeout_s=2.0"])
