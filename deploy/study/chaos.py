@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config, build_config
-from common.errors import ScdmpcError
+from common.errors import ConfigError, ScdmpcError
 from common.messages import StepRecord
 from common.metrics import RunMetrics
 from common.scenario import formation
@@ -216,6 +216,8 @@ def bench_chaos(args: argparse.Namespace, cfg: Config) -> list[dict[str, Any]]:
 
     rng = random.Random(args.seeds[0])
     root = args.out or Path(tempfile.mkdtemp(prefix="scdmpc-chaos-"))
+    if root.is_dir() and any(root.iterdir()):  # every case would be refused: its folder holds an earlier run
+        raise ConfigError(f"--out {root} is not empty (an earlier campaign's runs?); choose a new folder")
     plan = ["kill"] * args.kills + ["freeze"] * args.freezes + ["lab-kill"] * args.lab_kills + ["flood"] * args.floods
     rows = []
     for k, case in enumerate(plan):
