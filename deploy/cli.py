@@ -28,6 +28,7 @@ from deploy.args import (
     seconds,
 )
 from deploy.progress import Progress
+from deploy.solvers import add_parser as add_build_solvers_parser
 from deploy.solvers import prepare_solvers
 
 
@@ -228,6 +229,35 @@ def _add_scenario_parser(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_scenario)
 
 
+def _add_log_parsers(sub: argparse._SubParsersAction) -> None:
+    """The commands that read a run's log: info, repair, export, report, rerun, replay."""
+    p = sub.add_parser("info", help="what a run's MCAP log holds: duration, channels, links, config, scenario")
+    p.add_argument("log", type=Path, help="a run.mcap file")
+    p.set_defaults(func=cmd_info)
+    from deploy.logs import repair
+
+    repair.add_arguments(sub.add_parser("repair", help="make a truncated (lab killed) or unindexed log a complete indexed "
+                                                       "one that seeking readers and Foxglove open"))
+    from deploy.foxglove import export
+
+    export.add_export_parser(sub)
+    p = sub.add_parser("report", help="recompute a run's summary from its MCAP log; figures and an HTML page")
+    from deploy.logs import report
+
+    report.add_arguments(p)
+    p.set_defaults(func=report.cmd_report)
+    p = sub.add_parser("rerun", help="re-execute one agent offline on its recorded inputs and compare with the log")
+    from deploy.logs import rerun
+
+    rerun.add_arguments(p)
+    p.set_defaults(func=rerun.cmd_rerun)
+    p = sub.add_parser("replay", help="republish a run's MCAP log on Zenoh at the recorded timing (rate, filters, pause)")
+    from deploy.logs import replay
+
+    replay.add_arguments(p)
+    p.set_defaults(func=replay.cmd_replay)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="scdmpc", description="SCDMPC fleet: distributed MPC of CPM Lab vehicles.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
@@ -247,42 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter", dest="jitter_ms", type=float, default=None, metavar="MS", help="delay std. dev. [ms]")
     p.add_argument("--loss", dest="loss", type=float, default=None, metavar="P", help="loss probability")
     p.set_defaults(func=cmd_netem)
-    p = sub.add_parser("info", help="what a run's MCAP log holds: duration, channels, links, config, scenario")
-    p.add_argument("log", type=Path, help="a run.mcap file")
-    p.set_defaults(func=cmd_info)
-    from deploy.logs import repair
-
-    repair.add_arguments(sub.add_parser("repair", help="make a truncated (lab killed) or unindexed log a complete indexed "
-                                                       "one that seeking readers and Foxglove open"))
-    from deploy.foxglove import export
-
-    export.add_export_parser(sub)
     p = sub.add_parser("experiment", help="a grid of runs (controllers x vehicles x seeds x delays): results.csv, table.md, figures")
     from deploy.study import experiment
 
     experiment.add_arguments(p)
     p.set_defaults(func=experiment.cmd_experiment)
-    p = sub.add_parser("report", help="recompute a run's summary from its MCAP log; figures and an HTML page")
-    from deploy.logs import report
-
-    report.add_arguments(p)
-    p.set_defaults(func=report.cmd_report)
-    p = sub.add_parser("rerun", help="re-execute one agent offline on its recorded inputs and compare with the log")
-    from deploy.logs import rerun
-
-    rerun.add_arguments(p)
-    p.set_defaults(func=rerun.cmd_rerun)
-    p = sub.add_parser("replay", help="republish a run's MCAP log on Zenoh at the recorded timing (rate, filters, pause)")
-    from deploy.logs import replay
-
-    replay.add_arguments(p)
-    p.set_defaults(func=replay.cmd_replay)
+    _add_log_parsers(sub)
     _add_scenario_parser(sub.add_parser("scenario", help="draw a scenario (family, file or formation) to a PNG; "
                                                          "print it as scenario TOML"))
-    from deploy import solvers
-
-    solvers.add_arguments(sub.add_parser("build-solvers", help="compile the NLP solvers a fleet needs into the cache "
-                                                               "(faster agents; once per machine and settings)"))
+    add_build_solvers_parser(sub)
     p = sub.add_parser("config", help="print every config setting with default, unit and meaning")
     p.add_argument("--check", type=Path, default=None, help="validate a config file instead")
     p.set_defaults(func=cmd_config)

@@ -14,25 +14,31 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
-from agent.protocol import SolverBank
-from agent.solvers import SolverSource, compiler_id
 from common.config import Config, build_config, load_config
-from common.model import VehicleModel
 from deploy.args import EXIT_NOT_REACHED, EXIT_OK, positive_int
 from deploy.progress import Progress
 
 Problem = tuple[int, int, bool]  # (vehicles, obstacle slots, tube)
+# agent.protocol and agent.solvers (casadi) are imported where they are used: the command line parser imports
+# this module for every command
 
 
 def fleet_problems(cfg: Config, controller: str, n_vehicles: int) -> list[Problem]:
     """Every OCP the controllers of an ``n_vehicles`` fleet build (CMPC: one over the whole fleet)."""
+    from agent.protocol import SolverBank
+
     if controller == "cmpc":
         return [(n_vehicles, 0, False)]
     return SolverBank.fleet_problems(cfg, n_vehicles)
 
 
-def _bank(cfg: Config, mode: str) -> SolverBank:
+def _bank(cfg: Config, mode: str) -> Any:
+    from agent.protocol import SolverBank
+    from agent.solvers import SolverSource
+    from common.model import VehicleModel
+
     bank = SolverBank(VehicleModel(cfg.vehicle), cfg)
     bank.source = replace(SolverSource.from_config(cfg.controller), mode=mode)
     return bank
@@ -76,6 +82,8 @@ class BuildReport:
 
 def build(cfg: Config, problems: list[Problem], jobs: int, show: bool) -> BuildReport:
     """Compile what the cache lacks of ``problems``, ``jobs`` at a time, largest first."""
+    from agent.solvers import compiler_id
+
     todo = sorted(missing(cfg, problems), key=lambda p: (-p[0], -p[1]))
     report = BuildReport(len(problems), len(problems) - len(todo), 0, 0.0, compiler_id() is not None)
     if not todo or not report.compiler:
@@ -104,6 +112,8 @@ def prepare_solvers(cfg: Config, controller: str, n_vehicles: int, quiet: bool) 
     mode = cfg.controller.compiled_solvers
     if mode == "off":
         return
+    from agent.solvers import SolverSource
+
     problems = fleet_problems(cfg, controller, n_vehicles)
     source = SolverSource.from_config(cfg.controller)
     if mode == "build":
@@ -117,7 +127,10 @@ def prepare_solvers(cfg: Config, controller: str, n_vehicles: int, quiet: bool) 
               f"results); `scdmpc build-solvers --vehicles {n_vehicles}` compiles them once", file=sys.stderr)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """``scdmpc build-solvers``."""
+    p = sub.add_parser("build-solvers", help="compile the NLP solvers a fleet needs into the cache (faster agents; "
+                                             "once per machine and settings)")
     p.add_argument("--vehicles", type=positive_int, default=4,
                    help="fleet size whose solvers to compile (default 4; a fleet of N needs those of 1..min(N, 8) vehicles)")
     p.add_argument("--controller", choices=("scdmpc", "cmpc"), default="scdmpc", help="whose solvers (default scdmpc)")
@@ -132,6 +145,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_build_solvers(args: argparse.Namespace) -> int:
+    from agent.solvers import SolverSource
+
     cfg = load_config(args.config, args.overrides)
     problems = fleet_problems(cfg, args.controller, args.vehicles)
     source = SolverSource.from_config(cfg.controller)
