@@ -1,8 +1,8 @@
 """Compiled NLP solvers with a cache: an OCP's casadi functions compiled once per machine, loaded in a blink.
 
 casadi's ``nlpsol`` option ``jit`` compiles the NLP's functions (objective, constraints, their
-derivatives) with a C compiler; compiled, one solve takes about two thirds of the interpreted time
-(issue 13). Compiling takes tens of seconds per solver, so a compiled solver is kept in a cache
+derivatives) with a C compiler; compiled, one solve of this project's OCPs takes 8-22 % less time,
+with the same iterates (``scdmpc bench solvers``, docs/controller.md). Compiling takes tens of seconds per solver, so a compiled solver is kept in a cache
 directory: ``KEY.casadi`` (the serialized solver) links to its binary ``lib/KEY/*.so``
 (``jit_serialize = "link"``), which loading maps in place (milliseconds, no compiler needed,
 nothing unpacked).
@@ -104,13 +104,18 @@ def problem_descriptor(parts: dict[str, Any], flags: tuple[str, ...]) -> str:
     compiler and the CPU), mapped to its exact key by a ``.key`` file when its solver is compiled: whether the
     cache holds a fleet's solvers is then known without building their expressions (seconds at 8 vehicles).
     A changed input only costs one exact lookup, never a compilation."""
-    code = b"".join((Path(__file__).parent / name).read_bytes() for name in ("ocp.py", "solvers.py"))
-    code += (Path(__file__).parent.parent / "common" / "model.py").read_bytes()
     h = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode())
-    for part in (ca.__version__, repr(flags), compiler_id() or "", cpu_id()):
+    for part in (ca.__version__, repr(flags), compiler_id() or "", cpu_id(), _code_hash()):
         h.update(part.encode())
-    h.update(code)
     return h.hexdigest()[:32]
+
+
+@lru_cache(maxsize=1)
+def _code_hash() -> str:
+    """The code that builds the problems: any edit makes new descriptors."""
+    here = Path(__file__).parent
+    files = [here / "ocp.py", here / "solvers.py", here.parent / "common" / "model.py"]
+    return hashlib.sha256(b"".join(f.read_bytes() for f in files)).hexdigest()
 
 
 @dataclass
