@@ -77,12 +77,15 @@ class Plant:
         self.received_ns[j] = now_ns
         return True
 
+    def _current(self, j: int, t_ns: int) -> bool:
+        """Vehicle j has a command that has not timed out at t_ns (a lost vehicle's never does)."""
+        return self.commands[j] is not None and (bool(self.lost[j]) or t_ns - self.received_ns[j] <= self.timeout_ns)
+
     def following(self, t_ns: int) -> np.ndarray:
         """(N,) int64: the step of the command each vehicle follows at t_ns (-1: none, it brakes by itself)."""
         out = np.full(self.n, -1, dtype=np.int64)
         for j, cmd in enumerate(self.commands):
-            if cmd is not None and (self.lost[j] or t_ns - self.received_ns[j] <= self.timeout_ns) \
-                    and 0 <= (t_ns - cmd.start_time_ns) // cmd.dt_ns < len(cmd.inputs):
+            if cmd is not None and self._current(j, t_ns) and 0 <= (t_ns - cmd.start_time_ns) // cmd.dt_ns < len(cmd.inputs):
                 out[j] = cmd.step
         return out
 
@@ -91,7 +94,7 @@ class Plant:
         lo, hi = self.model.input_lower, self.model.input_upper
         for j, cmd in enumerate(self.commands):
             k = -1
-            if cmd is not None and (self.lost[j] or t_ns - self.received_ns[j] <= self.timeout_ns):
+            if cmd is not None and self._current(j, t_ns):
                 k = int((t_ns - cmd.start_time_ns) // cmd.dt_ns)
             if cmd is not None and 0 <= k < len(cmd.inputs):
                 u[j] = np.clip(cmd.inputs[k], lo, hi)
