@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from agent.controller import Status, StepResult, plan_command
+from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.feasibility import check_plans
 from agent.ocp import MultiVehicleOcp
 from agent.protocol import braking_plan, shifted_plan, shifted_warm_start
@@ -67,6 +67,7 @@ class CentralController:
 
     def _solve_step(self, states_msg: VehicleStates) -> StepResult:
         t0 = time.perf_counter_ns()
+        states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in range(self.n)])

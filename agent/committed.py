@@ -63,7 +63,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.controller import Status, StepResult, plan_command
+from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.ocp import FAR_AWAY_M
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
@@ -228,6 +228,7 @@ class CommittedAgent(SingleVehicleAgent):
         """Start a step: committed plans, conflicts, clusters; plans at once if nothing is to be waited for."""
         t0 = time.perf_counter_ns()
         self.result = None
+        states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
         self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,

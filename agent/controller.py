@@ -23,13 +23,13 @@ the agent process, the in-process simulation and the offline re-run drive both t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
 from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
-from common.model import SPEED, STEER
+from common.model import SPEED, STEER, VehicleModel
 from common.nodes import Node
 
 
@@ -55,6 +55,17 @@ def plan_command(sender: Node, step: int, vehicle: int, start_time_ns: int, dt_s
     """The command that makes ``vehicle`` follow ``plan`` (N_p + 1, 5): its inputs in force from step 1 on."""
     return Command(sender=int(sender.wire), step=step, vehicle_id=vehicle, start_time_ns=start_time_ns,
                    dt_ns=int(round(dt_s * 1e9)), inputs=plan[1:, SPEED:STEER + 1].copy(), plan=plan.copy(), fallback=fallback)
+
+
+def states_at_step(msg: VehicleStates, model: VehicleModel) -> VehicleStates:
+    """The state list with every pose predicted to its step's start (``sim_time_ns``): a pose measured
+    ``pose_age_ns`` earlier is moved on with the vehicle's inputs in force (the latency of the lab's
+    positioning). The same message if the poses are current."""
+    if msg.pose_age_ns <= 0 or len(msg.states) == 0:
+        return msg
+    z = np.asarray(msg.states, dtype=float)
+    moved = model.rollout_many(z, z[:, None, SPEED:STEER + 1], msg.pose_age_ns * 1e-9)[:, 1]
+    return replace(msg, states=moved, pose_age_ns=0)
 
 
 def answer_deadline_ns(period_ns: int, deadline_fraction: float, sent_ns: int, recv_ns: int) -> int:

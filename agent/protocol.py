@@ -42,7 +42,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agent.controller import Status, StepResult, plan_command
+from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.feasibility import Feasibility, check_plans
 from agent.ocp import MultiVehicleOcp, reference_guess
 from agent.solvers import SolverSource, problem_descriptor
@@ -264,6 +264,7 @@ class ScdmpcAgent(SingleVehicleAgent):
         """Start step ``states_msg.step``: graph, references, first solve; returns round-0 messages."""
         t0 = time.perf_counter_ns()
         self.result = None
+        states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
         graph = self._graph(states_msg)

@@ -106,7 +106,7 @@ class ControllerConfig:
                                     lo=0.0)
     committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
                                          lo=0.0)
-    plan_tolerance_m: float = _f(0.01, "m", "committed: a vehicle farther than this from where its committed plan says is "
+    plan_tolerance_m: float = _f(0.03, "m", "committed: a vehicle farther than this from where its committed plan says is "
                                  "off its plan (its plan is void; the others near it hold theirs)", lo=0.0)
     committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters (one "
                                     "cooperative OCP, solved by the cluster's smallest id); a conflict component larger "
@@ -277,6 +277,20 @@ class LabConfig:
                              "dropped and counted (inbox_full)", lo=1.0, hi=4096.0)
     max_message_kb: float = _f(1024.0, "kB", "largest message a process takes; larger ones are dropped unread and "
                                "counted (oversized)", lo=16.0, hi=65536.0)
+    plant: str = _f("cpm", "-", "the vehicles: cpm (the CPM Lab's µCar: identified dynamics with a 0.46 s speed lag and "
+                    "asymmetric steering, 80 ms actuator delay, a 50 Hz mid-level controller tracking the commanded "
+                    "trajectory, localization noise and latency; lab_sim/cpm.py) or ideal (the controller's own model, "
+                    "the command's inputs at once, exact states: the paper's setting)", choices=("cpm", "ideal"))
+    localization_noise_m: float = _f(0.002, "m", "cpm plant: positioning error of x and y, uniform within +-this (the CPM "
+                                     "Lab's simulated IPS)", lo=0.0, hi=0.5)
+    localization_noise_rad: float = _f(0.01, "rad", "cpm plant: positioning error of the yaw, uniform within +-this",
+                                       lo=0.0, hi=1.0)
+    localization_latency_ms: float = _f(20.0, "ms", "cpm plant: a state list carries the poses measured this long before "
+                                        "the step starts (one 50 Hz vehicle period: the vehicle's latest report)",
+                                        lo=0.0, hi=1000.0)
+    localization_seed: int = _f(0, "1", "cpm plant: seed of the positioning and the vehicles' sensor noise", lo=0)
+    footprint_offset_m: float = _f(0.006, "m", "cpm plant: the footprint's centre lies this far ahead of the pose "
+                                   "(collisions are footprint overlaps)", lo=-0.2, hi=0.2)
 
 
 @dataclass(frozen=True)

@@ -32,13 +32,18 @@ def pairwise_distances(xy: np.ndarray) -> np.ndarray:
     return np.sqrt((d**2).sum(-1))
 
 
-def colliding_pairs(poses: np.ndarray, length_m: float, width_m: float) -> list[tuple[int, int]]:
-    """Index pairs (i < j) whose footprints overlap; poses (N, >=3) as [x, y, yaw, ...]."""
+def colliding_pairs(poses: np.ndarray, length_m: float, width_m: float, offset_m: float = 0.0) -> list[tuple[int, int]]:
+    """Index pairs (i < j) whose footprints overlap; poses (N, >=3) as [x, y, yaw, ...]; each footprint's centre
+    lies offset_m ahead of its pose."""
     n = len(poses)
+    if offset_m:
+        poses = np.array(poses[:, :3], dtype=float)
+        poses[:, 0] += offset_m * np.cos(poses[:, 2])
+        poses[:, 1] += offset_m * np.sin(poses[:, 2])
     if n < 2:
         return []
     dist = pairwise_distances(poses[:, :2])
-    reach = np.hypot(length_m, width_m)  # farther apart than the sum of the half diagonals: no overlap
+    reach = np.hypot(length_m, width_m) + 2 * abs(offset_m)  # farther apart than the sum of the half diagonals: no overlap
     pairs = []
     for i in range(n):
         for j in range(i + 1, n):

@@ -35,7 +35,8 @@ class VehicleStates:
     controlled: (N,) uint8, 1 where an agent controls the vehicle (0: its agent is gone, the vehicle
     stops by itself); empty means all are controlled. command_steps: (N,) int64, the step of the
     command each vehicle follows from now on (-1: none yet); empty means not known (logs written
-    before the field existed).
+    before the field existed). pose_age_ns: the poses were measured this long before sim_time_ns (the
+    lab's positioning latency); speed and steering are the inputs in force at sim_time_ns.
     """
 
     sender: str
@@ -44,6 +45,7 @@ class VehicleStates:
     states: np.ndarray
     controlled: np.ndarray = field(default_factory=_all_controlled)
     command_steps: np.ndarray = field(default_factory=_no_command_steps)
+    pose_age_ns: int = 0
     round: int = 0
     schema: int = SCHEMA_VERSION
 

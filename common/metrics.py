@@ -116,13 +116,15 @@ class RunMetrics:
             self.path_dev[j] += path_dev[j]
             self.speed_dev[j] += speed_dev[j]
         vcfg = self.cfg.vehicle
+        offset = self.cfg.lab.footprint_offset_m if self.cfg.lab.plant == "cpm" else 0.0
         collided = False
         for sub in [states, *substates]:  # the step's start too: the first step's is the initial configuration
             if len(sub) > 1:
                 d = pairwise_distances(sub[:, :2])
                 np.fill_diagonal(d, np.inf)
                 self.min_distance_m = min(self.min_distance_m, float(d.min()))
-                if float(d.min()) < math.hypot(vcfg.length_m, vcfg.width_m) and colliding_pairs(sub, vcfg.length_m, vcfg.width_m):
+                if float(d.min()) < math.hypot(vcfg.length_m, vcfg.width_m) + 2 * abs(offset) and \
+                        colliding_pairs(sub, vcfg.length_m, vcfg.width_m, offset):
                     collided = True
         self.collision_steps += collided
         d_safe = self.cfg.controller.safety_distance_m

@@ -25,11 +25,10 @@ import numpy as np
 from common.config import Config, NetworkConfig
 from common.messages import AgentMetrics, Command, StepRecord, VehicleStates
 from common.metrics import RunMetrics
-from common.model import VehicleModel
 from common.nodes import CENTRAL, LAB, Node, controller_nodes
 from common.scenario import Scenario
 from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
-from lab_sim.plant import Plant
+from lab_sim.plant import make_plant
 
 
 # -- the emulated links ------------------------------------------------------------------------------
@@ -141,8 +140,7 @@ class LabCore:
         self.n = scenario.n
         self.nodes = controller_nodes(controller, self.n)
         self.dt_ns = int(round(cfg.controller.dt_s * 1e9))
-        self.plant = Plant(VehicleModel(cfg.vehicle), np.array(scenario.starts), cfg.controller.dt_s / cfg.sim.plant_substeps,
-                           cfg.sim.command_timeout_s, cfg.sim.stop_deceleration_mps2)
+        self.plant = make_plant(cfg, np.array(scenario.starts))
         self.metrics = RunMetrics(cfg, scenario, scenario.paths(cfg), controller, keep_steps=keep_steps)
         self.alive: set[Node] = set()
         self.ever_alive: set[Node] = set()
@@ -209,8 +207,9 @@ class LabCore:
         self._step_states = self.plant.states.copy()
         controlled = np.array([0 if any(j in self.vehicles_of(a) for a in self.lost) else 1 for j in range(self.n)],
                               dtype=np.uint8)
-        return VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self._step_states,
-                             controlled=controlled, command_steps=self.plant.following(step * self.dt_ns))
+        return VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self.plant.measured(),
+                             controlled=controlled, command_steps=self.plant.following(step * self.dt_ns),
+                             pose_age_ns=self.plant.pose_age_ns)
 
     def state_targets(self) -> list[Node]:
         """Who gets the state list: every controller not lost."""

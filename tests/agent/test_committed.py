@@ -25,6 +25,7 @@ from deploy.inprocess import simulate
 from lab_sim.core import LabCore
 
 CFG = build_config({}, [])
+IDEAL = build_config({}, ["lab.plant=ideal"])  # the controller's own model as the plant: predictions are exact
 
 
 @st.composite
@@ -176,7 +177,9 @@ def test_a_cluster_whose_plan_fails_the_check_holds_its_committed_plans(monkeypa
         held.extend(c.result.metrics.status for c in controllers if c.result.metrics.fallback)
 
     summary = _closed_loop(family_scenario("crossing", 4, 2, CFG), 60, check)
-    assert held and set(held) == {"hold"}
+    # (on the µCar a vehicle turning at full lock right cannot turn as tight as its plan: 5 cm off it, its plan is
+    # void and everyone near holds too, docs/plant.md)
+    assert "hold" in held and set(held) <= {"hold", "hold void"}
     assert summary["collisions"] == 0 and summary["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
 
 
@@ -393,7 +396,7 @@ def test_a_lost_vehicle_is_predicted_exactly_as_the_lab_moves_it():
     """Agent 1 dies after step K-1: state list K shows its vehicle uncontrolled, still on its command. Agent 0's
     prediction of it (its committed plan: the plan of step K-1, to its end at rest) is the trajectory the plant then
     drives, over the whole horizon; and it is a plan agent 0's new plans keep the safety distance to."""
-    h = _Harness(CFG, family_scenario("corridor", 2, 1, CFG))
+    h = _Harness(IDEAL, family_scenario("corridor", 2, 1, IDEAL))
     a0, a1 = h.agents
     kill = 6
     for k in range(kill):
@@ -401,7 +404,7 @@ def test_a_lost_vehicle_is_predicted_exactly_as_the_lab_moves_it():
     assert h.core.plant.states[1, SPEED] > 0.3  # it is moving when it dies
     h.core.agent_lost(a1.node)
     actual = []
-    for k in range(kill, kill + CFG.controller.horizon_steps + 1):
+    for k in range(kill, kill + IDEAL.controller.horizon_steps + 1):
         actual.append(h.core.plant.states[1].copy())
         h.step(k)
         if k == kill:
@@ -430,7 +433,7 @@ def test_a_follower_close_behind_a_dying_vehicle_keeps_its_distance_unless_the_d
             self.commands[j] = None
 
         monkeypatch.setattr(Plant, "lose", lose_and_brake)
-    cfg = CFG
+    cfg = IDEAL
     d_safe = cfg.controller.safety_distance_m
     sc = Scenario((4.0, 2.0), ((0.4, 1.0, 0.0), (0.4 + d_safe + 0.03, 1.0, 0.0)),
                   ((3.3, 1.0, 0.0), (3.3 + d_safe + 0.1, 1.0, 0.0)), 0.0, 1, "test")
@@ -454,7 +457,7 @@ def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_it
     plans' length) it drives its last plan to its end, at rest, and the follower keeps d_safe; braking after 1 s
     (the old default, now refused by the config loader for this variant) leaves that plan and the follower comes
     within the footprint."""
-    cfg = build_config({}, [])
+    cfg = IDEAL
     if timeout_s is not None:
         from dataclasses import replace
 

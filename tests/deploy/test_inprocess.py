@@ -108,3 +108,18 @@ def test_a_delay_longer_than_the_deadline_is_a_deadline_miss_on_the_simulated_ti
     cfg = build_config({}, ["sim.duration_s=2", "network.wifi.delay_ms=120", "lab.untimed_first_step=false"])
     out = simulate(formation(2, 1, cfg), cfg, "cmpc")
     assert out.summary["deadline_misses"] == 10 and np.abs(out.trajectory - out.trajectory[0]).max() == 0.0
+
+
+@pytest.mark.parametrize("controller, seed, path_deviation_m, min_distance_m, steps", [
+    ("scdmpc", 1, 0.36640390238570436, 0.26796790389652475, 40),
+    ("cmpc", 2, 0.26916433807729334, 0.26769925254879534, 36),
+])
+def test_the_ideal_plant_reproduces_the_runs_made_before_the_cpm_plant_existed(controller, seed, path_deviation_m,
+                                                                               min_distance_m, steps):
+    """`lab.plant = ideal` is the plant the paper's reproduction ran on: the figures are those of commit fd0b10f
+    (before `lab_sim/cpm.py`), to the rounding of the machine."""
+    cfg = build_config({}, ["lab.plant=ideal"])
+    summary = simulate(formation(4, seed, cfg), cfg, controller).summary
+    assert summary["steps"] == steps
+    assert summary["path_deviation_m"] == pytest.approx(path_deviation_m, rel=1e-9)
+    assert summary["min_distance_m"] == pytest.approx(min_distance_m, rel=1e-9)

@@ -10,7 +10,7 @@ from common.scenario import Scenario
 from lab_sim.core import CommandDelivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery
 from lab_sim.network import NetworkModel
 
-CFG = build_config({}, [])
+CFG = build_config({}, ["lab.plant=ideal"])  # the bookkeeping, on the plant that moves in closed form
 N_P = CFG.controller.horizon_steps
 DT_NS = int(CFG.controller.dt_s * 1e9)
 
@@ -126,7 +126,7 @@ def test_a_lost_vehicle_follows_its_command_to_its_end_then_brakes_and_one_witho
     predicted = core.plant.model.emergency_braking(start, decel, cfg.controller.dt_s, cfg.sim.plant_substeps, periods)
     assert predicted[-1] == pytest.approx(core.plant.states[1], abs=1e-9)
     # a vehicle whose command had timed out when its agent died brakes at once
-    core = _core(cfg=build_config({}, ["controller.variant=paper", "sim.command_timeout_s=1.0"]))
+    core = _core(cfg=build_config({}, ["controller.variant=paper", "sim.command_timeout_s=1.0", "lab.plant=ideal"]))
     core.begin_step(0)
     core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
     for k in range(6):  # 1.2 s > the 1 s timeout
@@ -147,7 +147,7 @@ def test_an_agent_back_before_its_braking_time_keeps_its_vehicle_going():
     core.advance_plant()
     assert core.begin_step(2).command_steps[1] == 0 and core.plant.states[1, 3] == 0.5
     # back after the timeout: still on its command (the timeout counts from its return) until a new one comes
-    core = _core(cfg=build_config({}, ["controller.variant=paper", "sim.command_timeout_s=1.0"]))
+    core = _core(cfg=build_config({}, ["controller.variant=paper", "sim.command_timeout_s=1.0", "lab.plant=ideal"]))
     core.begin_step(0)
     core.apply_command(_command(1, 1, 0, 0.5, 0), 0)
     core.agent_lost(Node.agent(1))
