@@ -199,7 +199,10 @@ def run_header(path: Path, metadata: dict[str, dict[str, str]], messages: int = 
         raise LogError(f"{path}: recorder schema {version}, this build reads up to {RECORDER_SCHEMA_VERSION}: "
                        f"use a newer scdmpc")
     try:
-        cfg = build_config(json.loads(run["config"]), [])
+        recorded = json.loads(run["config"])
+        if isinstance(recorded, dict) and isinstance(recorded.get("lab"), dict) and "plant" not in recorded["lab"]:
+            recorded["lab"]["plant"] = "ideal"  # written before lab.plant existed: every run then was on the ideal plant
+        cfg = build_config(recorded, [])
         scenario = Scenario.from_dict(json.loads(run["scenario"]))
         keys = Keys(run["run_id"])
         controller, clock, time_scale = run["controller"], run["clock"], float(run["time_scale"])

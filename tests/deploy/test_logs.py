@@ -314,3 +314,18 @@ def test_a_message_of_a_newer_schema_is_skipped_with_a_note(tmp_path, capsys):
     assert main(["report", str(tmp_path / "h.mcap"), "--out", str(tmp_path / "o"), "--no-figures"]) == 0
     err = capsys.readouterr().err
     assert "1 messages of another message schema" in err and "schema version 2" in err
+
+
+def test_a_log_written_before_the_plant_choice_is_read_as_the_ideal_plant():
+    """Every run before `lab.plant` existed ran on the ideal plant; its report must not count collisions with the
+    µCar's footprint (the new default)."""
+    from deploy.logs.reader import run_header
+
+    scenario = formation(2, 1, build_config({}, []))
+    old = build_config({}, []).to_dict()
+    del old["lab"]["plant"]
+    meta = {"scdmpc.run": {"config": json.dumps(old), "scenario": json.dumps(scenario.to_dict()), "run_id": "old",
+                           "controller": "scdmpc", "clock": "simulated", "time_scale": "1.0", "recorder_schema": "3"}}
+    assert run_header(Path("old.mcap"), meta, 1).cfg.lab.plant == "ideal"
+    meta["scdmpc.run"]["config"] = json.dumps(build_config({}, []).to_dict())
+    assert run_header(Path("new.mcap"), meta, 1).cfg.lab.plant == "cpm"
