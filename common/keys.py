@@ -15,7 +15,7 @@ key                                    what
 ``P/lab/control``                      launcher -> lab: start / stop
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
 ``P/lab/progress``                     lab -> launcher: progress (JSON)
-``P/lab/truth``                        recorder only: ground-truth vehicle states
+``P/lab/truth``                        recorder only: ground-truth vehicle states (the state list with the true states)
 ``P/lab/step``                         lab -> recorder, viewers: the lab's record of each step (StepRecord)
 ``<prefix>/replay/control``            replay tool: pause / resume / toggle / stop
 =====================================  =========================================================

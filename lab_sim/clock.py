@@ -43,10 +43,10 @@ def run(lab: Any) -> None:
 
 
 def publish_states(lab: Any, step: int) -> None:
-    """Begin ``step`` in the core and send its state list over the WiFi links (and to the recorder)."""
+    """Begin ``step`` in the core and send its state list over the WiFi links (the recorder gets the true states)."""
     payload = codec.encode(lab.core.begin_step(step))
     now = time.time_ns()
-    lab.recorder.write(lab.keys.truth(), payload, link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
+    lab.recorder.write(lab.keys.truth(), codec.encode(lab.core.truth), link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
     lab.schedule(lab.relay.state_list(lab.core.state_targets(), payload, now), now)
 
 

@@ -17,7 +17,7 @@ clock), the in-process simulation (:mod:`deploy.inprocess`, an in-memory bus), a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -150,6 +150,7 @@ class LabCore:
         self._commands: dict[int, set[int]] = {}
         self._metrics: dict[int, dict[Node, AgentMetrics]] = {}
         self._step_states = self.plant.states.copy()
+        self.truth: VehicleStates | None = None  # the current step's state list with the true states (the log's)
 
     @property
     def n_steps(self) -> int:
@@ -202,14 +203,17 @@ class LabCore:
 
     # -- one step ---------------------------------------------------------------------------------------
     def begin_step(self, step: int) -> VehicleStates:
-        """Step ``step`` starts: the state list (uncontrolled: vehicles whose agent is lost)."""
+        """Step ``step`` starts: the state list the agents get (uncontrolled: vehicles whose agent is lost; the
+        poses as the lab's positioning measured them); ``truth`` becomes the same list with the true states."""
         self.step = step
         self._step_states = self.plant.states.copy()
         controlled = np.array([0 if any(j in self.vehicles_of(a) for a in self.lost) else 1 for j in range(self.n)],
                               dtype=np.uint8)
-        return VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self.plant.measured(),
+        sent = VehicleStates(sender=LAB.wire, step=step, sim_time_ns=step * self.dt_ns, states=self.plant.measured(),
                              controlled=controlled, command_steps=self.plant.following(step * self.dt_ns),
                              pose_age_ns=self.plant.pose_age_ns)
+        self.truth = replace(sent, states=self._step_states.copy(), pose_age_ns=0)
+        return sent
 
     def state_targets(self) -> list[Node]:
         """Who gets the state list: every controller not lost."""

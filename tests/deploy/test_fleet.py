@@ -89,6 +89,13 @@ def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path)
 
     # scoping: every relayed commit went between two vehicles within the sending radius in that step
     truth = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/truth")}
+    # the log keeps what the agents were told (the positioning's poses, 20 ms old and noisy) and the truth apart
+    lists = [m.message for m in msgs if m.link == "wifi" and isinstance(m.message, VehicleStates)]
+    assert lists and all(s.pose_age_ns == 20_000_000 for s in lists)
+    off = max(np.abs(s.states[:, :2] - truth[s.step].states[:, :2]).max() for s in lists if s.step in truth)
+    assert 0 < off <= cfg.lab.localization_noise_m + cfg.vehicle.max_speed_mps * 0.02 + 1e-9
+    records = {m.message.step: m.message for m in msgs if m.topic.endswith("/lab/step")}
+    assert all(np.array_equal(truth[k].states, records[k].states) for k in records)
     keys = Keys(run_meta["run_id"])
     sending = interaction_radii_m(cfg)[1]
     for m in eth:
