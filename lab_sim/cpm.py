@@ -161,7 +161,8 @@ class CpmVehicles:
         along = dx * c + dy * sn  # >0: the reference is ahead
         cross = -dx * sn + dy * c  # >0: the reference is to the left
         head_err = np.remainder(ref[2] - heading + np.pi, 2 * np.pi) - np.pi
-        kappa = ref_curvature + g.lateral_per_m2 * cross + g.heading_per_m * head_err
+        # (backwards, the heading term damps with the opposite sign: the path is run through the other way)
+        kappa = ref_curvature + g.lateral_per_m2 * cross + np.where(ref_speed < 0, -1.0, 1.0) * g.heading_per_m * head_err
         servo = np.clip(dyn.servo_for_curvature(kappa), -1.0, 1.0)
         v_target = ref_speed + g.position_per_s * along
         v_target = np.where(ref_speed >= 0, np.maximum(v_target, max(self.min_speed, 0.0)), v_target)

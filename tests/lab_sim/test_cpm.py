@@ -145,3 +145,16 @@ def test_the_footprint_ahead_of_the_pose_decides_a_close_head_on_pair():
     poses = np.array([[0.0, 0.0, 0.0], [0.23, 0.0, np.pi]])
     assert colliding_pairs(poses, 0.22, 0.107) == []
     assert colliding_pairs(poses, 0.22, 0.107, 0.006) == [(0, 1)]
+
+
+def test_a_reversing_plan_is_tracked_too():
+    """Reversing allowed (vehicle.min_speed_mps < 0): the heading feedback damps the other way round, and a plan
+    that backs up on a curve is tracked within 15 mm (without that, the error grows along the path)."""
+    model = VehicleModel(VehicleConfig(min_speed_mps=-0.3))
+    k = np.arange(15)
+    inputs = np.column_stack([-np.minimum(np.minimum(0.128 * (k + 1), 0.3), 0.128 * (14 - k)), 0.3 * np.sin(k / 2)])
+    z0 = np.array([2.0, 2.0, 0.3, 0.0, 0.0])
+    cmd = Command(sender=0, step=0, vehicle_id=0, start_time_ns=0, dt_ns=DT_NS, inputs=inputs,
+                  plan=model.rollout(z0, inputs, 0.2))
+    errors = _track(CpmPlant(model, np.array([[2.0, 2.0, 0.3]]), H, 3.0), cmd, 15)
+    assert errors.max() < 0.015, errors.max()
