@@ -142,7 +142,9 @@ class StepRecord:
     AgentMetrics of this step counted (-1 the central controller); deadline_missed: real time, an
     answer came late; inbox_full: messages the lab could not take so far (cumulative); lost: the
     agents whose liveliness token has gone (-1 the central controller); oversized: messages the lab
-    dropped unread for their size so far (cumulative).
+    dropped unread for their size so far (cumulative); tracking_m (N,): each vehicle's largest distance
+    during the step from where the command it followed puts it (the trajectory its mid-level controller
+    tracks; 0 on the ideal plant and for a vehicle that follows none; empty in logs before the field).
     """
 
     sender: str
@@ -157,6 +159,7 @@ class StepRecord:
     inbox_full: int
     lost: tuple[int, ...] = field(default_factory=tuple)
     oversized: int = 0
+    tracking_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     round: int = 0
     schema: int = SCHEMA_VERSION
 
@@ -166,7 +169,7 @@ ARRAY_RANKS: dict[tuple[str, str], int] = {
     ("PlanMessage", "vehicle_ids"): 1, ("PlanMessage", "plans"): 3,
     ("Command", "inputs"): 2, ("Command", "plan"): 2,
     ("StepRecord", "states"): 2, ("StepRecord", "substates"): 3, ("StepRecord", "end_states"): 2,
-    ("StepRecord", "plans"): 3,
+    ("StepRecord", "plans"): 3, ("StepRecord", "tracking_m"): 1,
 }
 """The number of dimensions of each array field (the JSON view writes arrays as nested lists)."""
 

@@ -56,6 +56,9 @@ class RunMetrics:
     ever_stuck: np.ndarray = field(init=False)  # (N,) bool
     deadlock_time_s: float = 0.0
     agent_rejoins: int = 0  # agents re-admitted after they were lost (step records' ``lost`` shrank)
+    tracking_max_m: float = 0.0  # largest distance of a vehicle from its command's trajectory (StepRecord.tracking_m)
+    tracking_sum_m: float = 0.0  # ... summed over the vehicle-steps with a positive one
+    tracking_count: int = 0
     _lost_before: set[int] = field(default_factory=set)
 
     def __post_init__(self) -> None:
@@ -78,6 +81,11 @@ class RunMetrics:
         dt_s = self.cfg.controller.dt_s
         self.record_step(rec.step, rec.step * dt_s, rec.states, list(rec.substates), list(rec.plans), counted,
                          step_compute_ms, deadline_missed=rec.deadline_missed)
+        tracked = np.asarray(rec.tracking_m, dtype=float)
+        if len(tracked):
+            self.tracking_max_m = max(self.tracking_max_m, float(tracked.max()))
+            self.tracking_sum_m += float(tracked[tracked > 0].sum())
+            self.tracking_count += int((tracked > 0).sum())
         self.agent_rejoins += len(self._lost_before - set(rec.lost))
         self._lost_before = set(rec.lost)
         lost = set(range(self.scenario.n)) if -1 in rec.lost else set(rec.lost)
@@ -192,4 +200,6 @@ class RunMetrics:
             "deadlocks": int(self.ever_stuck.sum()),
             "deadlock_time_s": round(self.deadlock_time_s, 9),
             "agent_rejoins": self.agent_rejoins,
+            "max_tracking_error_m": self.tracking_max_m,
+            "mean_tracking_error_m": self.tracking_sum_m / self.tracking_count if self.tracking_count else 0.0,
         }

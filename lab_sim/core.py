@@ -266,7 +266,8 @@ class LabCore:
                             substates=np.array(substates).reshape(len(substates), self.n, 5),
                             end_states=self.plant.states.copy(), plans=np.array(plans),
                             counted=tuple(int(node.wire) for node, _ in counted), deadline_missed=bool(deadline_missed),
-                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost)), oversized=oversized)
+                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost)), oversized=oversized,
+                            tracking_m=self.plant.take_tracking())
         reached = self.metrics.record(record, agent_metrics, step_compute_ms)
         for book in (self._commands, self._metrics):
             for k in [k for k in book if k <= step]:

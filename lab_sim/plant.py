@@ -71,6 +71,11 @@ class Plant:
 
     pose_age_ns = 0  # how old the poses of :meth:`measured` are
 
+    def take_tracking(self) -> np.ndarray:
+        """(N,) each vehicle's largest distance from its command's trajectory since the last call: here 0 (the
+        vehicle is the trajectory)."""
+        return np.zeros(self.n)
+
     def measured(self) -> np.ndarray:
         """(N, 5) the state list the lab sends now: here the exact states."""
         return self.states.copy()
@@ -162,6 +167,7 @@ class CpmPlant(Plant):
         self._tables: list[np.ndarray | None] = [None] * self.n  # ... and what the mid-level controller needs of it
         self._history = [self.states.copy()]  # true states of the last sub-steps, newest last
         self._in_force = np.zeros((self.n, 2))
+        self._tracking = np.zeros(self.n)
 
     def apply(self, command: Command, now_ns: int) -> bool:
         if not super().apply(command, now_ns):
@@ -222,12 +228,15 @@ class CpmPlant(Plant):
         braking = np.zeros(self.n, dtype=bool)
         steering = self.states[:, STEER]
         rows[:, 6], rows[:, 7] = self.cars.s[3], steering  # no trajectory: the measured speed, the steering held
+        target = np.full((self.n, 2), np.nan)  # where each follower's command puts it after the tick
         for j, cmd in enumerate(self.commands):
-            table = self._tables[j]
-            if table is None or self._period(j, t_ns) is None:
+            table, fine = self._tables[j], self.references[j]
+            if table is None or fine is None or self._period(j, t_ns) is None:
                 braking[j] = True
                 continue
-            rows[j] = table[min(int((t_ns - cmd.start_time_ns) // self.h_ns), len(table) - 1)]  # type: ignore[union-attr]
+            i = int((t_ns - cmd.start_time_ns) // self.h_ns)  # type: ignore[union-attr]
+            rows[j] = table[min(i, len(table) - 1)]
+            target[j] = fine[min(i + 1, len(fine) - 1), :2]
         self.stopped[:] = braking
         decel = np.where(self.lost, self.stop_decel, self.model.params.max_acceleration_mps2)
         measured = self.cars.s.copy()
@@ -236,6 +245,12 @@ class CpmPlant(Plant):
         self.cars.advance()
         self._in_force = rows[:, 6:8]
         self.states = np.column_stack([self.cars.s.T, self.cars.steering_equivalent()])
+        off = np.hypot(*(self.states[:, :2] - target).T)
+        self._tracking = np.fmax(self._tracking, np.where(braking, 0.0, off))
+
+    def take_tracking(self) -> np.ndarray:
+        out, self._tracking = self._tracking, np.zeros(self.n)
+        return out
 
     def advance(self, t_ns: int, duration_ns: int) -> list[np.ndarray]:
         out = []

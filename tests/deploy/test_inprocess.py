@@ -123,3 +123,12 @@ def test_the_ideal_plant_reproduces_the_runs_made_before_the_cpm_plant_existed(c
     assert summary["steps"] == steps
     assert summary["path_deviation_m"] == pytest.approx(path_deviation_m, rel=1e-9)
     assert summary["min_distance_m"] == pytest.approx(min_distance_m, rel=1e-9)
+
+
+def test_the_summary_says_how_far_the_vehicles_were_from_their_commands():
+    """0 on the ideal plant (the vehicle is its command's trajectory); on the µCar a few millimetres, never as far
+    as the committed variant's plan tolerance."""
+    for plant, lo, hi in (("ideal", 0.0, 0.0), ("cpm", 1e-4, 0.03)):
+        cfg = build_config({}, [f"lab.plant={plant}"])
+        s = simulate(formation(2, 1, cfg), cfg, "scdmpc").summary
+        assert s["reached_formation"] and lo <= s["mean_tracking_error_m"] <= s["max_tracking_error_m"] <= hi, s
