@@ -11,6 +11,8 @@
 * ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
   latency beyond the configured delay at the receiver, and the lab process's CPU share.
 * ``matrix``: the closed-loop matrix (N x seeds x both controllers), a row per N and controller.
+* ``plant``: the lab's cost of one step of each plant (``lab.plant`` ideal and cpm): the state list measured, N
+  commands (their plans from it) applied, the period's sub-steps integrated; interleaved, median and p99 per step.
 * ``replay``: ``scdmpc replay --log LOG`` at each ``--rates`` value, received by a subscriber in
   this process: error of every inter-message gap against the recorded gap / rate (p50, p99, max)
   and the played duration against the recorded duration / rate.
@@ -41,10 +43,11 @@ from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos", "solvers"),
+    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos", "solvers",
+                                    "plant"),
                    help="what to measure")
     p.add_argument("--vehicles", type=int_list, default=None,
-                   help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16)")
+                   help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16, plant 4,8,20)")
     p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds per run (default: config)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file")
@@ -352,6 +355,47 @@ def bench_lab_memory(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def bench_plant(args: argparse.Namespace) -> list[dict]:
+    """Each plant's cost of a step at N vehicles (N in a row, each on a plan that speeds up and weaves), the two
+    plants interleaved step by step, over ``--duration`` simulated seconds (default 40: 200 steps)."""
+    from common.messages import Command
+    from common.model import VehicleModel
+    from lab_sim.plant import make_plant
+
+    rows = []
+    for n in args.vehicles or [4, 8, 20]:
+        plants, cmds = {}, {}
+        for name in ("ideal", "cpm"):
+            cfg = load_config(args.config, [*args.overrides, f"lab.plant={name}"])
+            model, dt_ns = VehicleModel(cfg.vehicle), int(round(cfg.controller.dt_s * 1e9))
+            steps = int(round((args.duration or 40.0) / cfg.controller.dt_s))
+            starts = np.column_stack([np.linspace(0.3, 3.7, n), np.full(n, 0.5), np.full(n, np.pi / 2)])
+            plants[name] = make_plant(cfg, starts)
+            k = np.arange(cfg.controller.horizon_steps)
+            inputs = np.column_stack([np.minimum(0.128 * (k + 1), 0.5), 0.2 * np.sin(k / 2)])
+            cmds[name] = (model, dt_ns, inputs)
+        times: dict[str, list[float]] = {"ideal": [], "cpm": []}
+        for step in range(steps):
+            for name, plant in plants.items():
+                model, dt_ns, inputs = cmds[name]
+                t0 = time.perf_counter()
+                states = plant.measured()
+                lab_s = time.perf_counter() - t0
+                commands = [Command(sender=j, step=step, vehicle_id=j, start_time_ns=step * dt_ns, dt_ns=dt_ns,
+                                    inputs=inputs, plan=model.rollout(states[j], inputs, dt_ns * 1e-9)) for j in range(n)]
+                t0 = time.perf_counter()  # (the plans are the agents' work: not timed)
+                for cmd in commands:
+                    plant.apply(cmd, step * dt_ns)
+                plant.advance(step * dt_ns, dt_ns)
+                times[name].append(lab_s + time.perf_counter() - t0)
+        for name in ("ideal", "cpm"):
+            ms = np.array(times[name]) * 1e3
+            rows.append({"vehicles": n, "plant": name, "steps": steps, "median_ms": round(float(np.median(ms)), 3),
+                         "p99_ms": round(float(np.percentile(ms, 99)), 3),
+                         "cpm/ideal (median)": round(float(np.median(times["cpm"]) / np.median(times["ideal"])), 2)})
+    return rows
+
+
 def bench_solvers(args: argparse.Namespace) -> list[dict]:
     from deploy.study.solver_bench import bench_solvers as run
 
@@ -375,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
              "replay": bench_replay, "lab-memory": bench_lab_memory,
-             "chaos": bench_chaos, "solvers": bench_solvers}
+             "chaos": bench_chaos, "solvers": bench_solvers, "plant": bench_plant}
     rows = kinds[args.kind](args)
     cmd = "scdmpc bench " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else f"scdmpc bench {args.kind}"
     print(f"# {cmd}  ({pinned}, {time.monotonic() - t0:.0f} s)")

@@ -192,3 +192,12 @@ def test_a_run_says_in_one_line_how_many_solvers_run_interpreted(tmp_path, capsy
     assert len([x for x in err.splitlines() if x.startswith("solvers:")]) == 1
     main([*common, "--out", str(tmp_path / "b"), "--set", "controller.compiled_solvers=off"])
     assert "solvers:" not in capsys.readouterr().err
+
+
+def test_bench_plant_times_both_plants_on_the_same_steps(tmp_path):
+    out = tmp_path / "plant.json"
+    # (--cores 64: every core, so that the test process is not left pinned to one)
+    assert main(["bench", "plant", "--vehicles", "2", "--duration", "0.6", "--cores", "64", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["plant"], r["steps"]) for r in rows] == [("ideal", 3), ("cpm", 3)]
+    assert all(r["median_ms"] > 0 and r["p99_ms"] >= r["median_ms"] for r in rows)
