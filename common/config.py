@@ -106,7 +106,7 @@ class ControllerConfig:
                                     lo=0.0)
     committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
                                          lo=0.0)
-    plan_tolerance_m: float = _f(0.03, "m", "committed: a vehicle farther than this from where its committed plan says is "
+    plan_tolerance_m: float = _f(0.1, "m", "committed: a vehicle farther than this from where its committed plan says is "
                                  "off its plan (its plan is void; the others near it hold theirs)", lo=0.0)
     committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters (one "
                                     "cooperative OCP, solved by the cluster's smallest id); a conflict component larger "
