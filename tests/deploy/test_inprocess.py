@@ -132,3 +132,18 @@ def test_the_summary_says_how_far_the_vehicles_were_from_their_commands():
         cfg = build_config({}, [f"lab.plant={plant}"])
         s = simulate(formation(2, 1, cfg), cfg, "scdmpc").summary
         assert s["reached_formation"] and lo <= s["mean_tracking_error_m"] <= s["max_tracking_error_m"] <= hi, s
+
+
+@pytest.mark.slow
+def test_a_vehicle_a_few_centimetres_off_its_plan_in_a_full_lock_turn_keeps_it():
+    """The µCar turns right less tightly than the controllers' model: in this swap of 8 a vehicle is more than 3 cm
+    off its plan at full lock. Within `controller.plan_tolerance_m` it keeps its plan in everyone's constraints and
+    re-plans from where it is (voided at 3 cm, it braked off the agreed plan and its follower ran into it: 4
+    collision steps, 0.118 m, docs/plant.md)."""
+    from common.families import family_scenario
+
+    cfg = build_config({}, ["sim.duration_s=30"])
+    s = simulate(family_scenario("swap", 8, 4, cfg), cfg, "scdmpc").summary
+    assert s["max_tracking_error_m"] > 0.03, "the case has the large deviation it is about"
+    assert s["reached_formation"] and s["collisions"] == 0
+    assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
