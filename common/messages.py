@@ -141,7 +141,8 @@ class StepRecord:
     force (a vehicle without one: its start state repeated); counted: the senders whose
     AgentMetrics of this step counted (-1 the central controller); deadline_missed: real time, an
     answer came late; inbox_full: messages the lab could not take so far (cumulative); lost: the
-    agents whose liveliness token has gone (-1 the central controller); oversized: messages the lab
+    agents whose liveliness token was gone at any time during the step (-1 the central controller; one
+    that came back within the step too); oversized: messages the lab
     dropped unread for their size so far (cumulative); tracking_m (N,): each vehicle's largest distance
     during the step from where the command it followed puts it (the trajectory its mid-level controller
     tracks; 0 on the ideal plant and for a vehicle that follows none; empty in logs before the field).

@@ -145,6 +145,7 @@ class LabCore:
         self.alive: set[Node] = set()
         self.ever_alive: set[Node] = set()
         self.lost: set[Node] = set()
+        self._lost_in_step: set[Node] = set()  # lost at any time during the current step (a rejoin within it too)
         self.step = -1
         self.plans: list[np.ndarray | None] = [None] * self.n
         self._commands: dict[int, set[int]] = {}
@@ -186,6 +187,7 @@ class LabCore:
             return False
         self.alive.discard(node)
         self.lost.add(node)
+        self._lost_in_step.add(node)
         for j in self.vehicles_of(node):
             self.plant.lose(j)
         return True
@@ -266,9 +268,11 @@ class LabCore:
                             substates=np.array(substates).reshape(len(substates), self.n, 5),
                             end_states=self.plant.states.copy(), plans=np.array(plans),
                             counted=tuple(int(node.wire) for node, _ in counted), deadline_missed=bool(deadline_missed),
-                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost)), oversized=oversized,
+                            inbox_full=inbox_full, lost=tuple(sorted(int(x.wire) for x in self.lost | self._lost_in_step)),
+                            oversized=oversized,
                             tracking_m=self.plant.take_tracking())
         reached = self.metrics.record(record, agent_metrics, step_compute_ms)
+        self._lost_in_step = set(self.lost)
         for book in (self._commands, self._metrics):
             for k in [k for k in book if k <= step]:
                 del book[k]

@@ -94,6 +94,19 @@ def test_a_lost_agent_is_uncontrolled_and_its_vehicle_brakes():
     assert core.all_gone
 
 
+def test_an_agent_lost_and_back_within_one_step_is_in_that_step_record_and_counts_as_a_rejoin():
+    """A frozen agent can lose its lease and be re-admitted before the step it stalled ends (its neighbours still
+    wait for it): the record says it was lost, so the rejoin is counted (found as a flaky fleet test)."""
+    core = _core()
+    core.begin_step(0)
+    core.agent_lost(Node.agent(1))
+    assert core.agent_up(Node.agent(1))
+    first = core.finish_step(core.advance_plant()).record
+    core.begin_step(1)
+    second = core.finish_step(core.advance_plant()).record
+    assert first.lost == (1,) and second.lost == () and core.metrics.agent_rejoins == 1
+
+
 def test_a_lost_vehicle_follows_its_command_to_its_end_then_brakes_and_one_without_a_valid_command_brakes_at_once():
     """Closed form: a lost vehicle ignores the command timeout (1 s = 5 periods) and drives its whole command (N_P
     periods at 0.5 m/s), refusing new commands; then its speed falls by decel * h every sub-step, to rest."""
