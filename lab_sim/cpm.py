@@ -26,7 +26,7 @@ vehicle solves a small gradient-descent MPC on the same model; this tracker is a
 inputs, outputs, model knowledge and delay compensation.)
 
 **Localization**: the indoor positioning system's error as ``SimulationIPS.cxx`` draws it (uniform,
-+-2 mm in x and y, +-0.01 rad in yaw), and a latency: a state list carries the pose measured that long
++-2 mm in x and y, +-0.01 rad in yaw: the defaults of ``lab.localization_noise_m`` / ``_rad``), and a latency: a state list carries the pose measured that long
 before the step starts.
 """
 
@@ -41,8 +41,6 @@ PARAMETERS = (1.004582, -0.142938, 0.195236, 3.560576, -2.190728, -9.726828, 2.5
 BATTERY_V = 7.8  # SimulationVehicle.cxx: the simulated battery voltage
 INPUT_DELAY_TICKS = 4  # SimulationVehicle.hpp: INPUT_DELAY
 COMPENSATION_TICKS = 3  # MpcController.hpp: MPC_DELAY_COMPENSATION_STEPS
-IPS_NOISE_M = 0.002  # SimulationIPS.cxx: 0.002 * frand_sym() on x and y
-IPS_NOISE_RAD = 0.01  # ... and 0.01 * frand_sym() on yaw
 
 X, Y, YAW, V = range(4)
 
