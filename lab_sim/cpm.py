@@ -124,7 +124,11 @@ class CpmVehicles:
         self.s[:3] = np.asarray(starts, dtype=float)[:, :3].T
         self.pipeline = np.zeros((INPUT_DELAY_TICKS, 2, m))  # [throttle, servo], oldest first
         self.pipeline[:, 1] = -self.dyn.p[8]  # the servo at straight ahead
-        self.outputs = self.pipeline[-COMPENSATION_TICKS:].copy()  # the controller's last outputs, oldest first
+
+    @property
+    def outputs(self) -> np.ndarray:
+        """The controller's last outputs that it compensates for, oldest first (the newest of the pipeline)."""
+        return self.pipeline[-COMPENSATION_TICKS:]
 
     @property
     def servo(self) -> np.ndarray:
@@ -134,8 +138,10 @@ class CpmVehicles:
     def steering_equivalent(self) -> np.ndarray:
         """(M,) the bicycle-model steering angle with the same path curvature as the servo in effect (for the log)."""
         wheelbase, l_r = self.geometry  # bicycle: curvature = sin(beta) / l_r, tan(beta) = l_r / L tan(delta)
-        beta = np.arcsin(np.clip(self.dyn.curvature(self.servo) * l_r, -1.0, 1.0))
-        return np.arctan(wheelbase / l_r * np.tan(beta)) if l_r > 0 else np.arctan(wheelbase * self.dyn.curvature(self.servo))
+        kappa = self.dyn.curvature(self.servo)
+        if l_r <= 0:
+            return np.arctan(wheelbase * kappa)
+        return np.arctan(wheelbase / l_r * np.tan(np.arcsin(np.clip(kappa * l_r, -1.0, 1.0))))
 
     def predict(self, measured: np.ndarray) -> np.ndarray:
         """The state (4, M) after the outputs still in the pipeline that the controller knows of (its delay
@@ -172,7 +178,6 @@ class CpmVehicles:
         throttle = dyn.throttle_for_acceleration(accel, s[V])
         at_rest = braking & (np.abs(s[V]) < 1e-6)
         throttle = np.where(at_rest, 0.0, throttle)
-        self.outputs = np.concatenate([self.outputs[1:], np.array([throttle, servo])[None]])
         self.pipeline = np.concatenate([self.pipeline[1:], np.array([throttle, servo])[None]])
 
     def advance(self) -> None:
@@ -185,7 +190,7 @@ class CpmVehicles:
 
 
 class Localization:
-    """What the lab's positioning delivers: poses with uniform noise, measured ``latency_s`` before they are read."""
+    """A positioning's error: poses with uniform noise, seeded (the latency is the plant's: it keeps the history)."""
 
     def __init__(self, seed: int | tuple[int, ...], noise_m: float, noise_rad: float):
         self.rng = np.random.default_rng(seed)
