@@ -23,20 +23,21 @@ from typing import Any
 
 from agent.controller import Controller, answer_deadline_ns
 from agent.factory import make_controller
-from common import codec
+from common import codec, sanity
+from common.access import Credential, user_of
 from common.errors import CodecError, ConfigError, ScdmpcError
 from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
-from common.runspec import RunSpec
-from common.transport import Inbox, open_session, reliable_publisher, session_config, stamp_now
+from common.runspec import RunSpec, process_input
+from common.transport import Inbox, open_session, reliable_publisher, stamp_now
 
 
 class AgentShell:
     """Wires one controller (an SCDMPC agent or the central CMPC) to Zenoh."""
 
-    def __init__(self, spec: RunSpec, node: Node):
-        self.spec, self.cfg = spec, spec.cfg
+    def __init__(self, spec: RunSpec, node: Node, credential: Credential | None = None):
+        self.spec, self.cfg, self.credential = spec, spec.cfg, credential
         self.keys = Keys(spec.run_id)
         self.node = node
         self.inbox = Inbox.for_config(self.cfg.lab.agent_inbox_capacity, self.cfg.lab)
@@ -56,8 +57,7 @@ class AgentShell:
         print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
     def run(self) -> int:
-        cfg = session_config("client", connect=[self.spec.endpoint])
-        with open_session(cfg) as session:
+        with open_session(self.spec.client_config(self.credential)) as session:
             self.session = session
             k = self.keys
             state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
@@ -115,20 +115,14 @@ class AgentShell:
         self._maybe_finish()
 
     def _on_state(self, key: str, payload: bytes, recv_ns: int, sent_ns: int | None = None) -> None:
+        status = self.core.status()
         try:
             msg = codec.decode(payload, VehicleStates)
-            if msg.states.shape != (self.spec.scenario.n, 5):
-                raise CodecError(f"state list of shape {msg.states.shape}, expected ({self.spec.scenario.n}, 5)")
+            problem = sanity.states_problem(msg, self.spec.scenario.n, status.step, self.cfg)
+            if problem:
+                raise CodecError(problem)
         except CodecError as exc:
-            self.malformed += 1
-            if self.malformed <= 3:
-                self._say(f"dropped a malformed state list on {key}: {exc}")
-            return
-        status = self.core.status()
-        if msg.step <= status.step:
-            self.malformed += 1
-            self._say(f"ignored a stale or repeated state list of step {msg.step} (at step {status.step})")
-            return
+            return self._refused(key, str(exc))
         if not status.decided and status.step >= 0:
             self._publish(self.core.abort_step("superseded"))  # a newer state list came before this step ended
             self._maybe_finish()
@@ -158,23 +152,27 @@ class AgentShell:
         try:
             msg = codec.decode(payload, PlanMessage)
             ends = self.keys.link_ends(key)
-            src = ends[0] if ends else None
-            if msg.sender != src:
-                raise CodecError(f"sender {msg.sender} on the link of {src}")
+            problem = sanity.plan_problem(msg, ends[0] if ends else None, self.spec.scenario.n, self.core.status().step,
+                                          self.cfg)
+            if problem:
+                raise CodecError(problem)
             if msg.plans.ndim != 3 or (msg.phase == 0 and msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)) \
                     or (msg.phase == 0 and len(msg.plans) != len(msg.vehicle_ids)):
                 raise CodecError(f"plans of shape {msg.plans.shape} for {len(msg.vehicle_ids)} vehicles")
         except CodecError as exc:
-            self.malformed += 1
-            if self.malformed <= 3:
-                self._say(f"dropped a malformed message on {key}: {exc}")
-            return
+            return self._refused(key, str(exc))
         self.core.receive(msg)
         status = self.core.status()
         # a late message of the previous step can be what the step waits for (committed variant)
         if not status.decided and msg.step in (status.step, status.step - 1):
             self._publish(self.core.advance(time.time_ns()))
             self._maybe_finish()
+
+    def _refused(self, key: str, why: str) -> None:
+        """A message that failed decoding or :mod:`common.sanity`: counted, the first ten logged, no effect."""
+        self.malformed += 1
+        if self.malformed <= 10:
+            self._say(f"dropped a malformed message on {key}: {why}")
 
     def _on_lost(self, key: str) -> None:
         node = self.keys.node_of(key)
@@ -205,13 +203,18 @@ class AgentShell:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m agent", description="One SCDMPC agent (or the central CMPC) of a fleet run.")
-    p.add_argument("--spec", required=True, help="run_spec.json written by scdmpc launch")
+    p.add_argument("--spec", required=True, help="run_spec.json written by scdmpc launch (the credential is read from "
+                                                 "credentials/ beside it), or - to read the spec and the credential from "
+                                                 "standard input (how the launcher starts it)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--id", type=int, help="vehicle / agent id")
     g.add_argument("--central", action="store_true", help="run the central CMPC controller")
     args = p.parse_args(argv)
+    node = CENTRAL if args.central else Node.agent(args.id)
     try:
-        spec = RunSpec.read(args.spec)
+        if args.id is not None and args.id < 0:
+            raise ConfigError(f"--id {args.id}: expected a vehicle id >= 0")
+        spec, credential = process_input(args.spec, user_of(node))
         if args.id is not None and not 0 <= args.id < spec.scenario.n:
             raise ConfigError(f"--id {args.id}: expected 0..{spec.scenario.n - 1}")
         if args.central != (spec.controller == "cmpc"):
@@ -220,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"agent: error: {exc}", file=sys.stderr)
         return 2
-    shell = AgentShell(spec, CENTRAL if args.central else Node.agent(args.id))
+    shell = AgentShell(spec, node, credential)
 
     def on_signal(signum: int, _frame: Any) -> None:
         shell.stop = True

@@ -277,6 +277,12 @@ class LabConfig:
                              "dropped and counted (inbox_full)", lo=1.0, hi=4096.0)
     max_message_kb: float = _f(1024.0, "kB", "largest message a process takes; larger ones are dropped unread and "
                                "counted (oversized)", lo=16.0, hi=65536.0)
+    access_control: bool = _f(True, "-", "fleet: the router authenticates every process with per-run credentials "
+                              "(DIR/credentials/, mode 600) and lets each agent publish only its own keys and subscribe "
+                              "only to its own state and links (common/access.py); false: anyone who reaches the "
+                              "router may publish anything (receivers still check every message)")
+    lease_s: float = _f(3.0, "s", "fleet: a process or host silent this long is lost (the Zenoh session lease; "
+                        "liveliness tokens of a crashed process go at once)", lo=0.5, hi=60.0)
     plant: str = _f("cpm", "-", "the vehicles: cpm (the CPM Lab's µCar: identified dynamics with a 0.46 s speed lag and "
                     "asymmetric steering, 80 ms actuator delay, a 50 Hz mid-level controller tracking the commanded "
                     "trajectory, localization noise and latency; lab_sim/cpm.py) or ideal (the controller's own model, "

@@ -11,13 +11,16 @@ from typing import IO, Any
 
 
 @contextlib.contextmanager
-def atomic_output(path: Path) -> Iterator[IO[bytes]]:
+def atomic_output(path: Path, private: bool = False) -> Iterator[IO[bytes]]:
     """A binary file to write ``path`` through: it appears whole on success, and not at all (nor any
-    temporary file) if the block raises."""
+    temporary file) if the block raises. ``private``: readable and writable by its owner only (mode 600,
+    from its creation on)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o666), "wb") as f:
             yield f
         os.replace(tmp, path)
     finally:
@@ -25,9 +28,10 @@ def atomic_output(path: Path) -> Iterator[IO[bytes]]:
             tmp.unlink()
 
 
-def write_atomic(path: Path, data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one, never a part."""
-    with atomic_output(path) as f:
+def write_atomic(path: Path, data: str | bytes, private: bool = False) -> Path:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the whole new one, never a part
+    (``private``: mode 600)."""
+    with atomic_output(path, private) as f:
         f.write(data.encode("utf-8") if isinstance(data, str) else data)
     return Path(path)
 

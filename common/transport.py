@@ -15,17 +15,26 @@ import struct
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from common.access import Credential
 from common.errors import ScdmpcError
 
 STAMP = struct.Struct("<q")  # attachment: send time [ns, wall clock]
 
 
-def session_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
-    """Config for a ``router``, ``peer`` or ``client`` session on explicit endpoints."""
+def session_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
+                   credential: Credential | None = None, users: Path | None = None, acl: dict[str, Any] | None = None,
+                   lease_s: float | None = None) -> zenoh.Config:
+    """Config for a ``router``, ``peer`` or ``client`` session on explicit endpoints.
+
+    ``credential``: the user name and password this session presents (:mod:`common.access`); ``users``: the
+    user:password dictionary a router authenticates clients against; ``acl``: its access-control list;
+    ``lease_s``: the lease after which a silent peer (a dead process, a host whose link is down) is lost.
+    """
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -36,6 +45,15 @@ def session_config(mode: str, listen: list[str] | None = None, connect: list[str
     if mode == "client":
         # keep retrying while the router comes up instead of failing at once
         cfg.insert_json5("connect/timeout_ms", "10000")
+    if credential is not None or users is not None:
+        auth: dict[str, str] = credential.to_dict() if credential is not None else {}
+        if users is not None:
+            auth["dictionary_file"] = str(users)
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    if acl is not None:
+        cfg.insert_json5("access_control", json.dumps(acl))
+    if lease_s is not None:
+        cfg.insert_json5("transport/link/tx/lease", str(int(lease_s * 1000)))
     return cfg
 
 
@@ -56,15 +74,15 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
             session.close()
 
 
-def free_tcp_port() -> int:
-    """A currently free TCP port on 127.0.0.1 (for parallel runs and tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
+def free_tcp_port(address: str = "127.0.0.1") -> int:
+    """A currently free TCP port on ``address`` of this machine (for parallel runs and tests)."""
+    with socket.socket(socket.AF_INET6 if ":" in address else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((address, 0))
         return int(s.getsockname()[1])
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def endpoint(port: int, address: str = "127.0.0.1") -> str:
+    return f"tcp/[{address}]:{port}" if ":" in address else f"tcp/{address}:{port}"
 
 
 def stamp_now() -> bytes:

@@ -148,13 +148,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
+    from deploy.fleet.hosts import load_inventory
     from deploy.fleet.launch import launch_overrides, run_fleet
 
     args.overrides = [*launch_overrides(args), *args.overrides]
     cfg, scenario = prepare_run(args)
+    inventory = load_inventory(args.hosts, args.controller, scenario.n) if args.hosts is not None else None
     prepare_solvers(cfg, args.controller, scenario.n, args.quiet)
     summary = run_fleet(cfg, scenario, args.controller, args.out, args.timeout, args.quiet, args.kills,
-                        foxglove_port=args.foxglove, overwrite=args.overwrite)
+                        foxglove_port=args.foxglove, overwrite=args.overwrite, inventory=inventory)
     if not args.quiet:
         print_result(summary)
         net = summary["network"]

@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from common import sanity
 from common.config import Config, NetworkConfig
-from common.messages import AgentMetrics, Command, StepRecord, VehicleStates
+from common.messages import AgentMetrics, Command, PlanMessage, StepRecord, VehicleStates
 from common.metrics import RunMetrics
 from common.nodes import CENTRAL, LAB, Node, controller_nodes
 from common.scenario import Scenario
@@ -145,6 +146,7 @@ class LabCore:
         self.alive: set[Node] = set()
         self.ever_alive: set[Node] = set()
         self.lost: set[Node] = set()
+        self.losses: list[dict[str, Any]] = []  # liveliness events: an agent lost or back, when
         self._lost_in_step: set[Node] = set()  # lost at any time during the current step (a rejoin within it too)
         self.step = -1
         self.plans: list[np.ndarray | None] = [None] * self.n
@@ -176,6 +178,7 @@ class LabCore:
         if node not in self.lost:
             return False
         self.lost.discard(node)
+        self.losses.append({"node": node.name, "event": "back", "step": self.step, "sim_time_s": self.sim_now_ns / 1e9})
         for j in self.vehicles_of(node):
             self.plant.release(j)
         return True
@@ -187,6 +190,7 @@ class LabCore:
             return False
         self.alive.discard(node)
         self.lost.add(node)
+        self.losses.append({"node": node.name, "event": "lost", "step": self.step, "sim_time_s": self.sim_now_ns / 1e9})
         self._lost_in_step.add(node)
         for j in self.vehicles_of(node):
             self.plant.lose(j)
@@ -222,16 +226,21 @@ class LabCore:
         return [a for a in self.nodes if a not in self.lost]
 
     def command_problem(self, key_vehicle: int | None, cmd: Command) -> str | None:
-        """Why a command received on vehicle ``key_vehicle``'s key is refused, or None if it is well-formed."""
-        if key_vehicle is None or cmd.vehicle_id != key_vehicle or not 0 <= key_vehicle < self.n or cmd.inputs.ndim != 2:
-            return f"command for vehicle {cmd.vehicle_id} on the key of {key_vehicle}"
-        return None
+        """Why a command received on vehicle ``key_vehicle``'s key is refused (:func:`common.sanity.command_problem`),
+        or None."""
+        return sanity.command_problem(cmd, key_vehicle, self.n, self.step, self.cfg)
+
+    def plan_problem(self, key_sender: int | None, msg: PlanMessage) -> str | None:
+        """Why a protocol message on ``key_sender``'s egress key is refused, or None."""
+        if self.node_of(Node.agent(key_sender) if key_sender is not None else None) is None:
+            return f"a plan message on the key of {key_sender}, not an agent of this run"
+        return sanity.plan_problem(msg, key_sender, self.n, self.step, self.cfg)
 
     def metrics_problem(self, node: Node | None, m: AgentMetrics) -> str | None:
         """Why metrics received on ``node``'s key are refused, or None."""
         if self.node_of(node) is None or (node.is_agent and m.sender != node.wire):  # type: ignore[union-attr]
             return f"metrics of {m.sender} on the key of {node}"
-        return None
+        return sanity.metrics_problem(m, self.step, self.cfg)
 
     def apply_command(self, cmd: Command, sim_now_ns: int) -> bool:
         """A command reached its vehicle at simulated time ``sim_now_ns``; True if the plant took it."""
@@ -289,12 +298,16 @@ class LabCore:
 
 
 def lab_summary(metrics: RunMetrics, seed: int | None, *, clock: str, time_scale: float, lost: list[Node],
-                stats: NetStats, network: NetworkConfig, recorded_messages: int) -> dict[str, Any]:
-    """The lab's summary: the run's figures and the network's (the lab process and the report alike)."""
+                stats: NetStats, network: NetworkConfig, recorded_messages: int,
+                losses: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The lab's summary: the run's figures and the network's (the lab process and the report alike).
+    ``losses``: the lab's liveliness events (an agent lost or back, with the step and simulated time)."""
     summary = metrics.summary(seed)
     summary["clock"] = clock
     summary["time_scale"] = time_scale
     summary["agents_lost"] = sorted(x.name for x in lost)
+    if losses is not None:
+        summary["agent_losses"] = losses
     summary["network"] = stats.summary()
     summary["network_config"] = network.to_dict()
     summary["recorded_messages"] = recorded_messages

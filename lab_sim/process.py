@@ -31,11 +31,14 @@ import threading
 import time
 from typing import Any
 
+import zenoh
+
 from common import codec
+from common.access import Credential, acl_rules, dictionary_file
 from common.errors import CodecError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
-from common.nodes import LAB, Node
+from common.nodes import LAB, controller_nodes
 from common.runspec import RunSpec
 from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config, viewer_publisher
 from lab_sim import clock
@@ -50,8 +53,8 @@ MALFORMED_RECORD_BYTES = 256  # of a malformed payload, recorded (the log grows 
 class LabProcess:
     """One lab run; :meth:`run` returns the summary when the scenario is over or a stop was requested."""
 
-    def __init__(self, spec: RunSpec, listen: str):
-        self.spec, self.cfg, self.listen = spec, spec.cfg, listen
+    def __init__(self, spec: RunSpec, listen: str, credential: Credential | None = None):
+        self.spec, self.cfg, self.listen, self.credential = spec, spec.cfg, listen, credential
         self.keys = Keys(spec.run_id)
         self.core = LabCore(self.cfg, spec.scenario, spec.controller, keep_steps=False)
         self.relay = Relay(NetworkModel(self.cfg.network))
@@ -60,6 +63,8 @@ class LabProcess:
         self._seq = itertools.count()
         self.started = threading.Event()
         self.stop_requested = False
+        self.foreign = 0  # messages from other processes on the keys only the lab publishes on
+        self.stopped_early: dict[str, Any] | None = None  # who asked the run to stop, at which step
         self.parent_pid = os.getppid()
         self._pubs: dict[str, Any] = {}
         self.realtime_t0_ns: int | None = None  # wall time of simulated t = 0 (real time, once started)
@@ -78,7 +83,7 @@ class LabProcess:
                 "controller": self.spec.controller, "clock": self.cfg.lab.clock, "time_scale": self.cfg.lab.time_scale}
         self.recorder: McapRecorder | None = None
         try:
-            with open_session(session_config("router", listen=[self.listen])) as session:
+            with open_session(self.router_config()) as session:
                 # the log is opened once the router is up: a lab that cannot start leaves any file there alone
                 self.recorder = McapRecorder(self.spec.out_dir / "run.mcap", meta)
                 self.session = session
@@ -88,6 +93,11 @@ class LabProcess:
                          ("control", k.control()))]
                 subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"),
                                                                     history=True))
+                # keys only the lab publishes on: anything there from another process is a forgery, recorded. Not the
+                # links: a subscriber of the lab's own would make every link look subscribed (the matching status of
+                # a delivery); there access control refuses a forger, and the receiving agent checks the sender.
+                subs += [session.declare_subscriber(key, self.inbox.handler("foreign"), allowed_origin=zenoh.Locality.REMOTE)
+                         for key in (f"{k.prefix}/wifi/*/state", k.progress(), k.step_record(), k.truth())]
                 self.netem = NetemService(session, k.netem(), self.relay.network)
                 self.viewer_pub = viewer_publisher(session, k.step_record())
                 token = session.liveliness().declare_token(k.lab_alive())
@@ -105,9 +115,28 @@ class LabProcess:
                 self.recorder.close()
         self.relay.stats.dropped["inbox_full"] = self.inbox.overflows
         self.relay.stats.dropped["oversized"] = self.inbox.oversized
-        return lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
+        summary = lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
                            time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
-                           network=self.relay.network.cfg, recorded_messages=self.recorder.messages)
+                           network=self.relay.network.cfg, recorded_messages=self.recorder.messages,
+                           losses=self.core.losses)
+        summary["stopped_early"] = self.stopped_early
+        summary["foreign_messages"] = self.foreign
+        return summary
+
+    def router_config(self) -> Any:
+        """The router: authenticating every client against the run's credentials and applying the run's access
+        control list (:mod:`common.access`), unless the run was made without access control."""
+        if not self.cfg.lab.access_control:
+            return session_config("router", listen=[self.listen], lease_s=self.cfg.lab.lease_s)
+        acl = acl_rules(self.keys, controller_nodes(self.spec.controller, self.spec.scenario.n))
+        return session_config("router", listen=[self.listen], credential=self.credential,
+                              users=dictionary_file(self.spec.out_dir), acl=acl, lease_s=self.cfg.lab.lease_s)
+
+    def request_stop(self, by: str) -> None:
+        """End the run after the current step; the summary says who asked (``stopped_early``)."""
+        if not self.stop_requested:
+            self.stopped_early = {"by": by, "step": self.core.step}
+        self.stop_requested = True
 
     def sim_now_ns(self) -> int:
         if self.realtime_t0_ns is None:
@@ -127,7 +156,7 @@ class LabProcess:
                                          src="netem", dst="lab")
             if os.getppid() != self.parent_pid:
                 self.say("launcher is gone; stopping")
-                self.stop_requested = True
+                self.request_stop("the launcher is gone")
             if now >= until_ns or self.stop_requested:
                 return
             wait_ns = min(until_ns, self.events[0][0]) - now if self.events else until_ns - now
@@ -149,9 +178,12 @@ class LabProcess:
             if text == "start":
                 self.started.set()
             elif text == "stop":
-                self.stop_requested = True
+                self.request_stop("a stop on the control key")
             else:
                 self.malformed(key, f"unknown control {text[:40]!r}", payload, recv, recv)
+        elif kind == "foreign":
+            self.foreign += 1
+            self.malformed(key, "published by a process other than the lab (a forgery)", payload, sent, recv)
         elif kind == "plan":
             self._on_plan(key, payload, sent, recv)
         elif kind == "command":
@@ -165,8 +197,9 @@ class LabProcess:
             msg = codec.decode(payload, PlanMessage)
         except CodecError as exc:
             return self.malformed(key, str(exc), payload, sent, recv)
-        if self.core.node_of(Node.agent(src) if src is not None else None) is None or msg.sender != src:
-            return self.malformed(key, f"sender {msg.sender} on the key of {src}", payload, sent, recv)
+        problem = self.core.plan_problem(src, msg)
+        if problem:
+            return self.malformed(key, problem, payload, sent, recv)
         self.schedule(self.relay.fabric(src, msg.vehicle_ids.tolist(), self.core.n, payload, sent, recv), recv)
 
     def _on_command(self, key: str, payload: bytes, sent: int, recv: int) -> None:

@@ -17,6 +17,7 @@ import json
 import os
 import queue
 import secrets
+import shlex
 import signal
 import subprocess
 import sys
@@ -25,14 +26,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.access import Credential, make_credentials, user_of
 from common.config import Config
 from common.errors import ConfigError, ScdmpcError
 from common.files import write_json_atomic
 from common.keys import Keys
-from common.nodes import CENTRAL, controller_nodes
-from common.runspec import RunSpec, claim_run_dir
+from common.nodes import CENTRAL, LAB, Node, controller_nodes
+from common.runspec import RunSpec, claim_run_dir, process_input_line
 from common.scenario import Scenario
-from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
+from common.transport import endpoint, free_tcp_port, open_session, reliable_put
+from deploy.fleet.hosts import LAB_HOST, Inventory
 from deploy.progress import Progress
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
@@ -66,8 +69,11 @@ class FleetError(ScdmpcError):
 class Fleet:
     """The processes of one run."""
 
-    def __init__(self, spec: RunSpec, out: Path, quiet: bool = False, foxglove_port: int | None = None):
+    def __init__(self, spec: RunSpec, out: Path, quiet: bool = False, foxglove_port: int | None = None,
+                 credentials: dict[str, Credential] | None = None, inventory: Inventory | None = None):
         self.spec, self.out, self.quiet = spec, out, quiet
+        self.credentials = credentials or {}
+        self.inventory = inventory
         self.foxglove_port = foxglove_port
         self.last_step = 0  # the steps the lab reported done
         self.live: Any = None
@@ -76,6 +82,7 @@ class Fleet:
         self.keys = Keys(spec.run_id)
         self.procs: dict[str, subprocess.Popen] = {}
         self.roles: dict[str, tuple[str, Any]] = {}
+        self.placed: dict[str, str] = {}  # process name -> host name
         self._log_files: list[Any] = []
         self.events: queue.Queue = queue.Queue(maxsize=10000)
         self.reported_exits: set[str] = set()
@@ -88,26 +95,36 @@ class Fleet:
         if not self.quiet:
             print(text, file=sys.stderr, flush=True)
 
-    def _spawn(self, name: str, role: str, ident: Any, module: str, extra: list[str]) -> None:
+    def _spawn(self, name: str, role: str, ident: Any, module: str, extra: list[str], node: Node) -> None:
+        """Start a process on its host (the inventory's prefix, or here) with its spec and credential on stdin."""
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
         self._log_files.append(log)
-        env = child_env()
-        env["PYTHONUNBUFFERED"] = "1"
-        cmd = [sys.executable, "-m", module, "--spec", str(self.out / "run_spec.json"), *extra]
-        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        host = self.inventory.host_of(node) if self.inventory is not None else None
+        python = host.python if host is not None and host.python else sys.executable
+        cmd = [*(host.prefix if host is not None else ()), python, "-u", "-m", module, "--spec", "-", *extra]
+        try:
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=child_env())
+        except OSError as exc:
+            raise FleetError(f"cannot start {name}{f' on {host.name}' if host else ''} ({shlex.join(cmd[:3])} ...): "
+                             f"{exc.strerror}") from None
+        self.procs[name] = proc
         self.roles[name] = (role, ident)
+        self.placed[name] = host.name if host is not None else LAB_HOST
+        with contextlib.suppress(BrokenPipeError):  # a process that died at once is reported by check_children
+            proc.stdin.write(process_input_line(self.spec, self.credentials.get(user_of(node))))  # type: ignore[union-attr]
+            proc.stdin.close()  # type: ignore[union-attr]
 
     def start_lab(self) -> None:
-        self._spawn("lab", "lab", None, "lab_sim", [])
+        self._spawn("lab", "lab", None, "lab_sim", [], LAB)
 
     def start_agents(self) -> list[str]:
         """One process per controller node; returns their names (``agent-<i>`` or ``central``)."""
         names = []
         for node in controller_nodes(self.spec.controller, self.spec.scenario.n):
             if node == CENTRAL:
-                self._spawn("central", "central", "central", "agent", ["--central"])
+                self._spawn("central", "central", "central", "agent", ["--central"], node)
             else:
-                self._spawn(f"agent-{node.vehicle}", "agent", node.vehicle, "agent", ["--id", str(node.vehicle)])
+                self._spawn(f"agent-{node.vehicle}", "agent", node.vehicle, "agent", ["--id", str(node.vehicle)], node)
             names.append(list(self.procs)[-1])
         return names
 
@@ -189,7 +206,7 @@ class Fleet:
         t0 = time.monotonic()
         self.start_lab()
         self.say(f"lab started (pid {self.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
-        with open_session(session_config("client", connect=[spec.endpoint])) as session:
+        with open_session(spec.operator_config()) as session:
             self.wait_alive(session, [keys.lab_alive()], spec.cfg.lab.ready_timeout_s, "lab")
             self.startup_s["lab"] = round(time.monotonic() - t0, 2)
             if self.foxglove_port is not None:
@@ -276,8 +293,24 @@ class Fleet:
                         rec["series"].append([t, round(mb, 2), self.last_step])
 
     def processes(self) -> list[dict[str, Any]]:
-        return [{"role": role, "id": ident, "pid": self.procs[name].pid, "exit_status": self.procs[name].returncode}
-                for name, (role, ident) in self.roles.items()]
+        return [{"role": role, "id": ident, "host": self.placed[name], "pid": self.procs[name].pid,
+                 "exit_status": self.procs[name].returncode} for name, (role, ident) in self.roles.items()]
+
+    def hosts_lost(self, losses: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The hosts (of the inventory) all of whose agents the lab lost at once and never got back: the host's
+        name and address, the step and simulated time of the first loss, the agents."""
+        if self.inventory is None:
+            return []
+        out = []
+        for host in self.inventory.hosts:
+            names = {n.name for n in host.nodes}
+            mine = [e for e in losses if e["node"] in names]
+            final = {e["node"]: e for e in mine}  # each node's last event
+            if names and set(final) == names and all(e["event"] == "lost" for e in final.values()):
+                first = min((e for e in mine if e["event"] == "lost"), key=lambda e: e["step"])
+                out.append({"host": host.name, "address": host.address, "step": first["step"],
+                            "sim_time_s": first["sim_time_s"], "agents": sorted(names, key=lambda s: (len(s), s))})
+        return out
 
 
 def launch_overrides(args: argparse.Namespace) -> list[str]:
@@ -331,11 +364,13 @@ def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list
 
 def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
               quiet: bool = False, kills: list[tuple[int, int]] | None = None,
-              on_started: Any = None, foxglove_port: int | None = None, overwrite: bool = False) -> dict[str, Any]:
+              on_started: Any = None, foxglove_port: int | None = None, overwrite: bool = False,
+              inventory: Inventory | None = None) -> dict[str, Any]:
     """Run a fleet to completion and return the summary (also written to out/summary.json).
 
     foxglove_port: serve the live view (:mod:`deploy.foxglove.live`) on this port (0: any free one).
     overwrite: replace the run ``out`` holds (default: refuse such a folder, :func:`common.runspec.claim_run_dir`).
+    inventory: the hosts the agents run on (:mod:`deploy.fleet.hosts`); None: every process here, on 127.0.0.1.
 
     kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
     that step. on_started: called with the :class:`Fleet` once every process is up (tests).
@@ -343,12 +378,20 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     _check_options(cfg, scenario, controller, kills or [], foxglove_port)
     claim_run_dir(out, overwrite)  # never read another run's lab summary, never mix two runs' files
     out.mkdir(parents=True, exist_ok=True)
-    spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(free_tcp_port()), controller=controller,
-                   cfg=cfg, scenario=scenario, out_dir=out.resolve())
+    address = inventory.lab_address if inventory is not None else "127.0.0.1"
+    try:
+        port = inventory.lab_port if inventory is not None and inventory.lab_port else free_tcp_port(address)
+    except OSError as exc:
+        raise FleetError(f"the lab's address {address} is not one of this machine's ({exc.strerror}); "
+                         f"run scdmpc launch on the lab host") from None
+    spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(port, address), controller=controller,
+                   cfg=cfg, scenario=scenario, out_dir=out.resolve(),
+                   hosts=inventory.placement() if inventory is not None else {})
+    credentials = make_credentials(out, controller_nodes(controller, scenario.n)) if cfg.lab.access_control else {}
     spec.write(out / "run_spec.json")
     if timeout_s is None:
         timeout_s = 120 + cfg.sim.duration_s * (cfg.lab.time_scale if cfg.lab.clock == "realtime" else 6.0)
-    fleet = Fleet(spec, out, quiet, foxglove_port)
+    fleet = Fleet(spec, out, quiet, foxglove_port, credentials, inventory)
     progress = Progress("fleet", not quiet)
     interrupted = False
     error: str | None = None
@@ -373,6 +416,7 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
         raise FleetError(error or f"the lab wrote no summary; see {out / 'logs' / 'lab.log'}")
     summary = json.loads(lab_summary_path.read_text())
     summary["processes"] = fleet.processes()
+    summary["hosts_lost"] = fleet.hosts_lost(summary.get("agent_losses", []))
     summary["process_failures"] = fleet.failures
     summary["exit_statuses"] = statuses
     summary["memory_mb"] = fleet.memory
@@ -395,5 +439,8 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", type=parse_port, nargs="?", const=DEFAULT_FOXGLOVE_PORT, default=None, metavar="PORT",
                    help=f"stream the live view to Foxglove on ws://127.0.0.1:PORT (default port {DEFAULT_FOXGLOVE_PORT}; "
                         "0: any free port); needs the optional extra foxglove")
+    p.add_argument("--hosts", type=Path, default=None, metavar="FILE",
+                   help="run the agents on other hosts: a host inventory (TOML: the lab's address, and per host the "
+                        "command prefix that starts a process there and its agents; docs/deploy.md)")
     p.add_argument("--kill-agent", dest="kills", type=parse_kill, action="append", default=[], metavar="ID@STEP",
                    help="fault injection: SIGKILL agent ID's process at step STEP (repeatable)")

@@ -14,7 +14,7 @@ from typing import Any
 from common.errors import ConfigError
 from common.keys import Keys
 from common.runspec import RunSpec
-from common.transport import open_session, session_config
+from common.transport import open_session
 
 
 def cmd_netem(args: argparse.Namespace) -> int:
@@ -30,7 +30,7 @@ def cmd_netem(args: argparse.Namespace) -> int:
                 request[name] = value
         if len(request) == 1:
             raise ConfigError("netem: give at least one of --delay, --jitter, --loss")
-    with open_session(session_config("client", connect=[spec.endpoint])) as session:
+    with open_session(spec.operator_config()) as session:
         replies = list(session.get(keys.netem(), payload=json.dumps(request).encode(), timeout=5.0))
     answers = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
     if not answers:

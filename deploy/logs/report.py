@@ -7,7 +7,9 @@ the same :class:`common.metrics.RunMetrics` the lab used, rebuilds the network s
 the send and delivery stamps of the recorded messages, applies the recorded netem changes, and so
 recomputes every key the lab wrote into the run's summary. Keys that only the launcher knows
 (``processes``, ``exit_statuses``, ``memory_mb``, ``startup_s``, ``process_failures``: operating-system facts about
-the processes) are not in the log and are listed as such.
+the processes; ``agent_losses``, ``hosts_lost``: the lab's liveliness events, when and where; ``stopped_early``: who stopped the
+run; ``foreign_messages``: messages of other processes on the lab's own keys) are not in the log and
+are listed as such.
 
 A truncated log (the lab was killed) gives a partial summary of the steps it holds, marked
 ``log_truncated``; a log without step records (older recorder) or with messages of a newer schema
@@ -40,7 +42,8 @@ from lab_sim.core import lab_summary
 from lab_sim.network import NetStats, NetworkModel, eth_link, wifi_link
 from lab_sim.recorder import RECORDER_SCHEMA_VERSION
 
-LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb", "startup_s")
+LAUNCHER_KEYS = ("processes", "process_failures", "exit_statuses", "memory_mb", "startup_s", "agent_losses", "hosts_lost",
+                 "stopped_early", "foreign_messages")
 
 
 @dataclass

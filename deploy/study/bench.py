@@ -161,7 +161,8 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
 
     rows = []
     for n in args.vehicles or [16]:
-        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}"])
+        # the bench plays every agent from one session: without access control (which would refuse that)
+        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}", "lab.access_control=false"])
         per_agent = _messages_per_agent_step(n)
         rate = per_agent * n / cfg.controller.dt_s
         out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")

@@ -190,7 +190,9 @@ def flood_case(cfg: Config, rng: random.Random, out: Path) -> dict[str, Any]:
 
         threading.Thread(target=flooder, daemon=True).start()
 
-    run_cfg = _with(cfg, ["sim.stop_at_formation=false", "sim.duration_s=60"])  # the flood ends within the run
+    # the flood ends within the run; it comes from an anonymous client, which access control would refuse at once:
+    # without it every message reaches the processes, and their bounds are what this case measures
+    run_cfg = _with(cfg, ["sim.stop_at_formation=false", "sim.duration_s=60", "lab.access_control=false"])
     scenario = formation(4, seed, run_cfg)
     summary = run_fleet(run_cfg, scenario, "scdmpc", out, quiet=True, on_started=on_started)
     ref = simulate(scenario, run_cfg, "scdmpc").summary

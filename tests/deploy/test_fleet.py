@@ -156,7 +156,8 @@ def test_killed_agent_does_not_take_the_fleet_down(tmp_path):
 
 
 def test_malformed_messages_are_counted_and_dropped_and_netem_changes_links(tmp_path, capsys):
-    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=20"])  # still running for netem
+    # still running for netem; no access control: an anonymous client reaches every receiver, which must check
+    cfg = build_config({}, ["sim.stop_at_formation=false", "sim.duration_s=20", "lab.access_control=false"])
     out = tmp_path / "fleet"
     result: dict = {}
 
@@ -302,8 +303,9 @@ def test_an_agent_frozen_past_its_lease_rejoins(tmp_path):
 def test_a_flood_of_malformed_and_oversized_messages_is_bounded(tmp_path):
     """Issue 16, item 4: 3 000 malformed messages on 300 distinct keys and 30 messages of 2 MB on the agents'
     keys: counted in a bounded table, recorded with their first 256 bytes, logged a few times, dropped
-    unread when oversized; the decisions of the run are those of the same run without the flood."""
-    cfg = build_config({}, [])
+    unread when oversized; the decisions of the run are those of the same run without the flood. Without access
+    control, which would refuse the anonymous flooder (test_access.py)."""
+    cfg = build_config({}, ["lab.access_control=false"])
     out = tmp_path / "fleet"
     flood: dict = {}
 
@@ -326,7 +328,7 @@ def test_a_flood_of_malformed_and_oversized_messages_is_bounded(tmp_path):
     net = summary["network"]
     malformed = net["messages_malformed"]
     assert len(malformed) <= 33 and sum(malformed.values()) == 3000 and malformed["(other keys)"] == 3000 - 32 * 10
-    assert net["messages_dropped"]["oversized"] == 30
+    assert net["messages_dropped"]["oversized"] == 60  # the lab sees those on the state key too (a forgery)
     lab_log = (out / "logs" / "lab.log").read_text().splitlines()
     assert len(lab_log) < 200, len(lab_log)
     assert "oversized messages dropped: 30" in (out / "logs" / "agent-1.log").read_text()

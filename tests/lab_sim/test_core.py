@@ -209,9 +209,12 @@ def test_plant_substeps_in_parts_equal_one_whole_step():
 def test_command_problems_are_named():
     core = _core()
     cmd = _command(0, 0, 0, 0.1, 0)
+    assert "step 0 at step -1" in core.command_problem(0, cmd)  # before its state list went out
+    core.begin_step(0)
     assert core.command_problem(0, cmd) is None
     assert "vehicle 0 on the key of 1" in core.command_problem(1, cmd)
     assert core.command_problem(None, cmd) is not None
+    assert "step 1 at step 0" in core.command_problem(0, _command(0, 0, 1, 0.1, DT_NS))  # common/sanity.py
 
 
 # -- the relay ---------------------------------------------------------------------------------------
