@@ -38,7 +38,7 @@ def require_namespaces() -> None:
 
 
 @dataclass(frozen=True)
-class TestNetwork:
+class LabNetwork:
     lab: str  # the lab host's namespace
     lab_address: str
     hosts: tuple[str, ...]  # compute hosts' namespaces
@@ -61,7 +61,7 @@ def _kill_inside(ns: str) -> None:
                 os.kill(int(pid), signal.SIGKILL)
 
 
-def leftover_pids(net: TestNetwork) -> list[int]:
+def leftover_pids(net: LabNetwork) -> list[int]:
     """Processes still running in the test's namespaces."""
     out = []
     for ns in (net.lab, *net.hosts):
@@ -71,7 +71,7 @@ def leftover_pids(net: TestNetwork) -> list[int]:
 
 
 @contextlib.contextmanager
-def lab_network(n_hosts: int) -> Iterator[TestNetwork]:
+def lab_network(n_hosts: int) -> Iterator[LabNetwork]:
     """A lab namespace (bridge at 10.213.0.1) and ``n_hosts`` hosts (10.213.0.11, .12, ...) on veth links."""
     require_namespaces()
     tag = secrets.token_hex(3)
@@ -97,7 +97,7 @@ def lab_network(n_hosts: int) -> Iterator[TestNetwork]:
             _ip("-n", ns, "link", "set", host_end, "up")
             ends.append(lab_end)
             addresses.append(address)
-        yield TestNetwork(lab, f"{SUBNET}.1", hosts, tuple(addresses), tuple(ends))
+        yield LabNetwork(lab, f"{SUBNET}.1", hosts, tuple(addresses), tuple(ends))
     finally:
         for ns in made:
             _kill_inside(ns)
