@@ -44,7 +44,9 @@ class AgentShell:
         self.malformed = 0
         self.stop = False
         self.parent_pid = os.getppid()
-        self.link_subs: dict[int, Any] = {}
+        self.link_subs: dict[int | str, Any] = {}
+        self.direct = self.cfg.lab.network == "direct"
+        self._link_pubs: dict[int, Any] = {}
         self.subscription_changes = 0
         t0 = time.perf_counter()
         self.core: Controller = make_controller(spec.controller, node, spec.scenario.paths(self.cfg), self.cfg)
@@ -61,6 +63,8 @@ class AgentShell:
             self.session = session
             k = self.keys
             state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
+            if self.direct and self.node.is_agent:
+                self._subscribe(set())  # every link into this agent, before its token says it is up
             alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"))
             # the lab's token: an agent started by hand (a restart) has no launcher to stop it when the run ends
             lab_sub = session.liveliness().declare_subscriber(k.lab_alive(), self.inbox.handler("lab"))
@@ -139,6 +143,14 @@ class AgentShell:
         return recv_ns + int(self.cfg.lab.step_timeout_s * 1e9)  # the lab waits, but a lost message must not stall us
 
     def _subscribe(self, neighbours: set[int]) -> None:
+        """Listen on the links from the current neighbours (fabric). Direct mode: on every link into this agent, once,
+        as there is no relay to hold a message for a receiver that subscribes late; senders put only on the links
+        to their sub-graph, so it still hears only what is addressed to it."""
+        if self.direct:
+            if not self.link_subs:
+                self.link_subs["*"] = self.session.declare_subscriber(f"{self.keys.prefix}/eth/*/{self.node.name}",
+                                                                      self.inbox.handler("plan"))
+            return
         for q in list(self.link_subs):
             if q not in neighbours:
                 self.link_subs.pop(q).undeclare()
@@ -183,8 +195,17 @@ class AgentShell:
             self._maybe_finish()
 
     def _publish(self, messages: list[PlanMessage]) -> None:
+        """To the fabric (the egress key), or in direct mode on the link to every other agent of the sub-graph."""
         for m in messages:
-            self.pub_plan.put(codec.encode(m), attachment=stamp_now())  # type: ignore[union-attr]
+            payload = codec.encode(m)
+            if not self.direct:
+                self.pub_plan.put(payload, attachment=stamp_now())  # type: ignore[union-attr]
+                continue
+            for j in m.vehicle_ids.tolist():
+                if j != self.node.vehicle and 0 <= j < self.spec.scenario.n:
+                    if j not in self._link_pubs:
+                        self._link_pubs[j] = reliable_publisher(self.session, self.keys.link(self.node, j))
+                    self._link_pubs[j].put(payload, attachment=stamp_now())
 
     def _maybe_finish(self) -> None:
         """Send the step's commands and metrics once it is decided (once)."""

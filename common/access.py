@@ -8,9 +8,9 @@ child its own on standard input, never on a command line. The router (the lab's 
 authenticates every client with Zenoh user/password authentication and applies :func:`acl_rules`,
 which deny by default and allow:
 
-* agent i: put on its own keys (``P/agent/<i>/{plan,command,metrics}``), its liveliness token,
-  subscribe to its state list (``P/wifi/<i>/state``), the links into it (``P/eth/*/<i>``), every
-  agent's plans in direct mode (``P/agent/*/plan``) and the agents' and the lab's liveliness;
+* agent i: put on its own keys (``P/agent/<i>/{plan,command,metrics}``; in direct mode the links out of it,
+  ``P/eth/<i>/*``), its liveliness token; subscribe to its state list (``P/wifi/<i>/state``), the links
+  into it (``P/eth/*/<i>``) and the agents' and the lab's liveliness;
 * central: put every vehicle's command (``P/agent/*/command``) and its own metrics; its state list;
 * operator: put ``P/lab/control`` and query ``P/lab/netem``; subscribe to anything of the run.
 
@@ -100,7 +100,8 @@ def _rule(rule_id: str, messages: list[str], keys: list[str], flows: tuple[str, 
 
 
 def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, Any]:
-    """The router's ``access_control`` config for a run with controller ``nodes`` (deny by default)."""
+    """The router's ``access_control`` config for a run with controller ``nodes`` (deny by default); ``direct``: the
+    agents send to each other on the links' keys (``lab.network = direct``)."""
     p = keys.prefix
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -131,8 +132,8 @@ def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, 
         if node == CENTRAL:
             grant(user_of(node), [keys.all_commands(), keys.metrics(node)], [keys.state(node)], [keys.agent_alive(node)])
         else:
-            sub = [keys.state(node), f"{p}/eth/*/{node.name}"] + ([keys.all_egress()] if direct else [])
-            grant(user_of(node), [keys.egress(node), keys.command(node.vehicle), keys.metrics(node)], sub,
-                  [keys.agent_alive(node)])
+            put = [keys.egress(node), keys.command(node.vehicle), keys.metrics(node)]
+            grant(user_of(node), put + ([f"{p}/eth/{node.name}/*"] if direct else []),
+                  [keys.state(node), f"{p}/eth/*/{node.name}"], [keys.agent_alive(node)])
     grant(OPERATOR, [keys.control()], [f"{p}/**"], [], [keys.netem()])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

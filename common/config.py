@@ -277,6 +277,10 @@ class LabConfig:
                              "dropped and counted (inbox_full)", lo=1.0, hi=4096.0)
     max_message_kb: float = _f(1024.0, "kB", "largest message a process takes; larger ones are dropped unread and "
                                "counted (oversized)", lo=16.0, hi=65536.0)
+    network: str = _f("fabric", "-", "fleet: fabric (the lab relays the agents' messages over emulated Ethernet links: "
+                      "delays, loss, netem) or direct (the agents send each message straight to its receivers through "
+                      "Zenoh, on the links' keys; the lab records them and emulates the WiFi only)",
+                      choices=("fabric", "direct"))
     access_control: bool = _f(True, "-", "fleet: the router authenticates every process with per-run credentials "
                               "(DIR/credentials/, mode 600) and lets each agent publish only its own keys and subscribe "
                               "only to its own state and links (common/access.py); false: anyone who reaches the "

@@ -38,13 +38,13 @@ from common.access import Credential, acl_rules, dictionary_file
 from common.errors import CodecError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
-from common.nodes import LAB, controller_nodes
+from common.nodes import LAB, Node, controller_nodes
 from common.runspec import RunSpec
 from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config, viewer_publisher
 from lab_sim import clock
 from lab_sim.core import CommandDelivery, Delivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery, lab_summary
 from lab_sim.netem import NetemService
-from lab_sim.network import MALFORMED_KEYS, NetworkModel
+from lab_sim.network import MALFORMED_KEYS, NetworkModel, eth_link
 from lab_sim.recorder import McapRecorder
 
 MALFORMED_RECORD_BYTES = 256  # of a malformed payload, recorded (the log grows at most this much per message)
@@ -91,6 +91,8 @@ class LabProcess:
                 subs = [session.declare_subscriber(key, self.inbox.handler(kind)) for kind, key in
                         (("plan", k.all_egress()), ("command", k.all_commands()), ("metrics", k.all_metrics()),
                          ("control", k.control()))]
+                if self.cfg.lab.network == "direct":  # the agents send to each other: the lab listens and records
+                    subs.append(session.declare_subscriber(k.all_links(), self.inbox.handler("direct")))
                 subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"),
                                                                     history=True))
                 # keys only the lab publishes on: anything there from another process is a forgery, recorded. Not the
@@ -128,7 +130,8 @@ class LabProcess:
         control list (:mod:`common.access`), unless the run was made without access control."""
         if not self.cfg.lab.access_control:
             return session_config("router", listen=[self.listen], lease_s=self.cfg.lab.lease_s)
-        acl = acl_rules(self.keys, controller_nodes(self.spec.controller, self.spec.scenario.n))
+        acl = acl_rules(self.keys, controller_nodes(self.spec.controller, self.spec.scenario.n),
+                        direct=self.cfg.lab.network == "direct")
         return session_config("router", listen=[self.listen], credential=self.credential,
                               users=dictionary_file(self.spec.out_dir), acl=acl, lease_s=self.cfg.lab.lease_s)
 
@@ -186,6 +189,8 @@ class LabProcess:
             self.malformed(key, "published by a process other than the lab (a forgery)", payload, sent, recv)
         elif kind == "plan":
             self._on_plan(key, payload, sent, recv)
+        elif kind == "direct":
+            self._on_direct(key, payload, sent, recv)
         elif kind == "command":
             self._on_command(key, payload, sent, recv)
         elif kind == "metrics":
@@ -201,6 +206,24 @@ class LabProcess:
         if problem:
             return self.malformed(key, problem, payload, sent, recv)
         self.schedule(self.relay.fabric(src, msg.vehicle_ids.tolist(), self.core.n, payload, sent, recv), recv)
+
+    def _on_direct(self, key: str, payload: bytes, sent: int, recv: int) -> None:
+        """Direct mode: agent q's message to agent j on link key ``P/eth/q/j``, heard on its way; recorded with its
+        send stamp and the lab's receive time, and counted as relayed (the receiving agent checks it itself)."""
+        ends = self.keys.link_ends(key)
+        try:
+            msg = codec.decode(payload, PlanMessage)
+        except CodecError as exc:
+            return self.malformed(key, str(exc), payload, sent, recv)
+        problem = self.core.plan_problem(ends[0] if ends else None, msg)
+        if problem is None and (ends is None or not 0 <= ends[1] < self.core.n or ends[1] not in msg.vehicle_ids):
+            problem = f"a message of sub-graph {msg.vehicle_ids.tolist()[:8]} on the link to {ends and ends[1]}"
+        if problem:
+            return self.malformed(key, problem, payload, sent, recv)
+        src, dst = Node.agent(ends[0]), Node.agent(ends[1])  # type: ignore[index]
+        d = PlanDelivery(eth_link(ends[0], ends[1]), src, dst, payload, sent, recv)  # type: ignore[index]
+        self.relay.delivered(d, recv)
+        self.recorder.write(key, payload, link=d.kind, src=src.path, dst=dst.path, publish_ns=sent, log_ns=recv)  # type: ignore[union-attr]
 
     def _on_command(self, key: str, payload: bytes, sent: int, recv: int) -> None:
         try:

@@ -320,6 +320,8 @@ def launch_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"lab.clock={args.clock}")
     if getattr(args, "time_scale", None) is not None:
         out.append(f"lab.time_scale={args.time_scale}")
+    if getattr(args, "network", None):
+        out.append(f"lab.network={args.network}")
     return out
 
 
@@ -351,6 +353,10 @@ def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list
                    foxglove_port: int | None) -> None:
     """One-line errors for launch options that cannot work, before anything starts."""
     n_steps = int(round(cfg.sim.duration_s / cfg.controller.dt_s))
+    eth = [cfg.network.eth, *(v for k, v in cfg.network.links.items() if k.startswith("eth"))]
+    if cfg.lab.network == "direct" and any(s.delay_ms or s.jitter_ms or s.loss for s in eth):
+        raise ConfigError("--network direct: the agents' messages go over the real network, which the lab does not "
+                          "emulate; remove the network.eth settings (the WiFi ones still apply)")
     for ident, step in kills:
         if controller != "scdmpc" or not 0 <= ident < scenario.n:
             raise ConfigError(f"--kill-agent {ident}: expected an agent id 0..{scenario.n - 1} of an scdmpc fleet")
@@ -439,6 +445,9 @@ def add_launch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", type=parse_port, nargs="?", const=DEFAULT_FOXGLOVE_PORT, default=None, metavar="PORT",
                    help=f"stream the live view to Foxglove on ws://127.0.0.1:PORT (default port {DEFAULT_FOXGLOVE_PORT}; "
                         "0: any free port); needs the optional extra foxglove")
+    p.add_argument("--network", choices=("fabric", "direct"), default=None,
+                   help="fabric: the lab relays the agents' messages over emulated Ethernet links (default); direct: "
+                        "the agents send to each other through Zenoh, the lab records every message")
     p.add_argument("--hosts", type=Path, default=None, metavar="FILE",
                    help="run the agents on other hosts: a host inventory (TOML: the lab's address, and per host the "
                         "command prefix that starts a process there and its agents; docs/deploy.md)")

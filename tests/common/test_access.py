@@ -120,6 +120,23 @@ def test_an_agent_speaks_only_for_itself_and_hears_only_its_own_keys(tmp_path):
     assert b"state" not in spy and b"link" not in spy
 
 
+def test_in_direct_mode_an_agent_sends_on_its_own_links_only(tmp_path):
+    r = _Router(tmp_path)
+    k = r.keys
+    r.cfg = session_config("router", listen=[r.ep], credential=r.creds["lab"], users=dictionary_file(tmp_path),
+                           acl=acl_rules(k, controller_nodes("scdmpc", 3), direct=True))
+    with open_session(r.cfg) as lab:
+        sub = lab.declare_subscriber(k.all_links(), r.on_sample)
+        with open_session(r.client("agent-1")) as a1, open_session(r.client("agent-2")) as a2:
+            a2.put(k.link(1, 0), b"forged")
+            a2.put(k.link(2, 0), b"own")
+            a1.put(k.link(1, 0), b"own")
+            assert _wait(lambda: len(r.got) >= 2)
+            time.sleep(0.2)
+        sub.undeclare()
+    assert sorted(r.got) == sorted([(k.link(2, 0), b"own"), (k.link(1, 0), b"own")])
+
+
 def test_the_operator_may_stop_the_run_and_an_agent_may_not(tmp_path):
     r = _Router(tmp_path)
     k = r.keys

@@ -84,11 +84,14 @@ def _launch(net: LabNetwork, out: Path, hosts: Path, args: list[str]) -> subproc
 
 
 @pytest.mark.xdist_group("fleet")
-def test_six_vehicles_on_three_hosts_decide_as_on_one(tmp_path):
+@pytest.mark.parametrize("network", ["fabric", "direct"])
+def test_six_vehicles_on_three_hosts_decide_as_on_one(tmp_path, network):
+    """The lab emulating the Ethernet (fabric) or the agents sending to each other (direct): the decisions of the
+    single-host simulated-clock run, and every message between agents in the log."""
     cfg = build_config({}, [])
     with lab_network(3) as net:
         hosts = _net_inventory(tmp_path, net, [[0, 1], [2, 3], [4, 5]])
-        proc = _launch(net, tmp_path / "fleet", hosts, ["--vehicles", "6", "--seed", "1", "--quiet"])
+        proc = _launch(net, tmp_path / "fleet", hosts, ["--vehicles", "6", "--seed", "1", "--quiet", "--network", network])
         output, _ = proc.communicate(timeout=600)
         assert proc.returncode == 0, output
         assert leftover_pids(net) == [], "a process was left on a host"
@@ -106,6 +109,9 @@ def test_six_vehicles_on_three_hosts_decide_as_on_one(tmp_path):
     _, msgs = read_log(tmp_path / "fleet" / "run.mcap")
     eth = [m for m in msgs if m.link == "eth"]
     assert len(eth) == summary["network"]["messages_relayed"] > 0
+    assert all(m.log_ns >= m.publish_ns for m in eth)
+    keys = Keys(spec["run_id"])
+    assert {keys.link_ends(m.topic) for m in eth} <= {(q, j) for q in range(6) for j in range(6) if q != j}
     assert not summary["network"]["messages_malformed"] and summary["foreign_messages"] == 0
 
 
