@@ -1,7 +1,7 @@
 """The agent process: one per vehicle (or one central CMPC process), a thin shell around the core.
 
-It opens its own Zenoh session (client of the lab's router, multicast scouting off, explicit
-loopback endpoint), declares a liveliness token, subscribes to its vehicle's state key and to the
+It opens its own Zenoh session (client of the lab's router at the run spec's endpoint, with its own
+credential, multicast scouting off), declares a liveliness token, subscribes to its vehicle's state key and to the
 per-link keys of its *current* coupling neighbours only (declared and undeclared as the graph
 changes), and drives the same controller as ``scdmpc sim`` (:func:`agent.factory.make_controller`)
 through the one interface of :mod:`agent.controller`: no branch on which controller it is.

@@ -16,10 +16,11 @@ from lab_sim.network import NetworkModel
 
 
 class NetemService:
-    """Serves ``show`` and change requests on ``key`` for ``network``."""
+    """Serves ``show`` and change requests on ``key`` for ``network``; ``emulated_eth`` False (direct mode): the
+    Ethernet links are the real network, and changes to them are refused."""
 
-    def __init__(self, session: Any, key: str, network: NetworkModel, capacity: int = 100):
-        self.key, self.network = key, network
+    def __init__(self, session: Any, key: str, network: NetworkModel, capacity: int = 100, emulated_eth: bool = True):
+        self.key, self.network, self.emulated_eth = key, network, emulated_eth
         self._queries: queue.Queue = queue.Queue(maxsize=capacity)
 
         def on_query(query: Any) -> None:  # hand over to the lab's thread, which replies
@@ -37,6 +38,8 @@ class NetemService:
         if request["target"] == "show":
             return {"ok": True, "network": self.network.cfg.to_dict(),
                     "overrides": {k: vars(v) for k, v in self.network.overrides.items()}}, None
+        if not self.emulated_eth and str(request["target"]).startswith("eth"):
+            raise ConfigError("direct mode: the agents' messages go over the real network; the lab emulates the WiFi only")
         settings = {k: v for k, v in request.items() if k != "target"}
         change = self.network.update(str(request["target"]), settings)
         record = {"time_ns": time.time_ns(), "target": request["target"], "settings": settings, "change": change}

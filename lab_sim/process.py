@@ -1,7 +1,8 @@
 """The lab simulator process: a thin Zenoh and wall-clock shell around the lab core.
 
-It hosts the Zenoh router of the fleet (agents connect to it as clients), so every message passes
-through this process. Zenoh callbacks only put raw samples into one bounded inbox; one thread
+It hosts the Zenoh router of the fleet (agents connect to it as clients, each with its own
+credential; the router applies the run's access-control list, :mod:`common.access`), so every
+message passes through this process. Zenoh callbacks only put raw samples into one bounded inbox; one thread
 does the rest in order: it hands messages to the :class:`~lab_sim.core.Relay` and the
 :class:`~lab_sim.core.LabCore`, schedules the typed deliveries they return on the wall clock,
 records every delivered or dropped message, and runs the step clock (:mod:`lab_sim.clock`).
@@ -12,12 +13,14 @@ records every delivered or dropped message, and runs the step clock (:mod:`lab_s
   agent of its sub-graph (the message's ``vehicle_ids``) over link ``eth:q->j``, after the link's
   delay, on key ``P/eth/q/j``. A receiver that has not yet subscribed (it learns its neighbours
   from the same state list) gets the message as soon as it subscribes, within one period; after
-  that the message counts as dropped (``unmatched``).
+  that the message counts as dropped (``unmatched``). In direct mode (``lab.network = direct``) the
+  agents put on the link keys themselves; the lab only hears and records those messages.
 * **recorder** - every delivered message with send and delivery stamps, dropped ones apart,
   ground truth, step records, metrics, netem changes, derived Foxglove channels.
 
-Malformed messages on any key are counted and dropped. The vehicle of an agent whose liveliness
-token disappears is marked uncontrolled in the state list and stops (no command for 1 s).
+Malformed messages and messages that fail :mod:`common.sanity` on any key are counted, recorded and
+dropped. The vehicle of an agent whose liveliness token disappears is marked uncontrolled in the
+state list and drives the plan it follows to its end (:class:`~lab_sim.plant.Plant`).
 """
 
 from __future__ import annotations
@@ -100,7 +103,8 @@ class LabProcess:
                 # a delivery); there access control refuses a forger, and the receiving agent checks the sender.
                 subs += [session.declare_subscriber(key, self.inbox.handler("foreign"), allowed_origin=zenoh.Locality.REMOTE)
                          for key in (f"{k.prefix}/wifi/*/state", k.progress(), k.step_record(), k.truth())]
-                self.netem = NetemService(session, k.netem(), self.relay.network)
+                self.netem = NetemService(session, k.netem(), self.relay.network,
+                                          emulated_eth=self.cfg.lab.network == "fabric")
                 self.viewer_pub = viewer_publisher(session, k.step_record())
                 token = session.liveliness().declare_token(k.lab_alive())
                 self.say(f"router on {self.listen}, run {self.spec.run_id}, {self.core.n} vehicles, "
@@ -118,9 +122,9 @@ class LabProcess:
         self.relay.stats.dropped["inbox_full"] = self.inbox.overflows
         self.relay.stats.dropped["oversized"] = self.inbox.oversized
         summary = lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
-                           time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
-                           network=self.relay.network.cfg, recorded_messages=self.recorder.messages,
-                           losses=self.core.losses)
+                              time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
+                              network=self.relay.network.cfg, recorded_messages=self.recorder.messages,
+                              losses=self.core.losses)
         summary["stopped_early"] = self.stopped_early
         summary["foreign_messages"] = self.foreign
         return summary

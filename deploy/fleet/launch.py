@@ -382,14 +382,15 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     that step. on_started: called with the :class:`Fleet` once every process is up (tests).
     """
     _check_options(cfg, scenario, controller, kills or [], foxglove_port)
-    claim_run_dir(out, overwrite)  # never read another run's lab summary, never mix two runs' files
-    out.mkdir(parents=True, exist_ok=True)
     address = inventory.lab_address if inventory is not None else "127.0.0.1"
     try:
-        port = inventory.lab_port if inventory is not None and inventory.lab_port else free_tcp_port(address)
+        port = free_tcp_port(address)
+        port = inventory.lab_port if inventory is not None and inventory.lab_port else port
     except OSError as exc:
-        raise FleetError(f"the lab's address {address} is not one of this machine's ({exc.strerror}); "
-                         f"run scdmpc launch on the lab host") from None
+        raise ConfigError(f"--hosts: the lab's address {address} is not one of this machine's ({exc.strerror}); "
+                          f"run scdmpc launch on the lab host") from None
+    claim_run_dir(out, overwrite)  # never read another run's lab summary, never mix two runs' files
+    out.mkdir(parents=True, exist_ok=True)
     spec = RunSpec(run_id=f"run{secrets.token_hex(4)}", endpoint=endpoint(port, address), controller=controller,
                    cfg=cfg, scenario=scenario, out_dir=out.resolve(),
                    hosts=inventory.placement() if inventory is not None else {})

@@ -75,3 +75,18 @@ def test_histogram_percentiles_within_a_bin_of_the_exact_ones(values, q):
     assert abs(h.percentile(q) - exact) <= DelayHistogram.BIN_MS
     assert h.summary()["count"] == len(values)
     assert h.summary()["mean"] == pytest.approx(float(np.mean(values)))
+
+
+def test_netem_refuses_ethernet_changes_in_direct_mode():
+    from lab_sim.netem import NetemService
+
+    class Session:
+        def declare_queryable(self, key, handler):
+            return None
+
+    network = NetworkModel(build_config({}, []).network)
+    direct = NetemService(Session(), "k", network, emulated_eth=False)
+    with pytest.raises(ConfigError, match="direct mode"):
+        direct.answer({"target": "eth:0->1", "delay_ms": 5}, 0)
+    reply, change = direct.answer({"target": "wifi", "delay_ms": 5}, 0)
+    assert reply["ok"] and change["settings"] == {"delay_ms": 5}
