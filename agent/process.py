@@ -46,6 +46,7 @@ class AgentShell:
         self.parent_pid = os.getppid()
         self.link_subs: dict[int | str, Any] = {}
         self.direct = self.cfg.lab.network == "direct"
+        self.limits = sanity.Limits.of(self.cfg, spec.scenario)
         self._link_pubs: dict[int, Any] = {}
         self.subscription_changes = 0
         t0 = time.perf_counter()
@@ -122,7 +123,7 @@ class AgentShell:
         status = self.core.status()
         try:
             msg = codec.decode(payload, VehicleStates)
-            problem = sanity.states_problem(msg, self.spec.scenario.n, status.step, self.cfg)
+            problem = sanity.states_problem(msg, status.step, self.limits)
             if problem:
                 raise CodecError(problem)
         except CodecError as exc:
@@ -164,8 +165,7 @@ class AgentShell:
         try:
             msg = codec.decode(payload, PlanMessage)
             ends = self.keys.link_ends(key)
-            problem = sanity.plan_problem(msg, ends[0] if ends else None, self.spec.scenario.n, self.core.status().step,
-                                          self.cfg)
+            problem = sanity.plan_problem(msg, ends[0] if ends else None, self.core.status().step, self.limits)
             if problem:
                 raise CodecError(problem)
             if msg.plans.ndim != 3 or (msg.phase == 0 and msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)) \

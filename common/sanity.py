@@ -3,7 +3,7 @@
 The codec checks types and shapes; these check what a well-formed but forged or corrupted message
 could still get wrong: the sender against the key it came on, the step against the receiver's
 current step, values against physical bounds. Each check returns why the message is refused, or
-None. The receivers (the lab for commands, plans and metrics; the agents for state lists and
+None; :class:`Limits` holds what a message of one run may hold. The receivers (the lab for commands, plans and metrics; the agents for state lists and
 plans) record or count a refused message and let it have no effect.
 
 Bounds are generous on purpose: a real message is never near them (a plan stays in the area and
@@ -13,11 +13,13 @@ within the vehicle's limits up to the solver's tolerance), a forged one with abs
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from common.config import Config
 from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
+from common.scenario import Scenario
 
 AREA_SLACK_M = 1.0  # a state or plan this far outside the area is not a vehicle of the lab
 SPEED_SLACK = 1.5  # |speed| up to this times the vehicle's limit (the µCar overshoots a little)
@@ -27,22 +29,41 @@ MAX_COMPUTE_NS = 3_600 * 10**9  # an hour per step: the lab's step timeout ends 
 MAX_COUNT = 100_000  # rounds, iterations, failures in one step (the protocol's limits are far below)
 
 
-def _bounded(values: np.ndarray, cfg: Config, what: str) -> str | None:
+@dataclass(frozen=True)
+class Limits:
+    """What a message of one run may hold: the scenario's area, the vehicles' limits, the controller's timing."""
+
+    n: int  # vehicles
+    area_m: tuple[float, float]
+    max_speed_mps: float  # |speed|, the slack included
+    max_steering_rad: float  # |steering|, the slack included
+    dt_ns: int
+    horizon_steps: int
+    steps: int  # of the run
+
+    @staticmethod
+    def of(cfg: Config, scenario: Scenario) -> Limits:
+        v = cfg.vehicle
+        return Limits(n=scenario.n, area_m=tuple(scenario.area_m), dt_ns=int(round(cfg.controller.dt_s * 1e9)),  # type: ignore[arg-type]
+                      max_speed_mps=SPEED_SLACK * max(v.max_speed_mps, abs(v.min_speed_mps)),
+                      max_steering_rad=v.max_steering_rad + STEERING_SLACK_RAD, horizon_steps=cfg.controller.horizon_steps,
+                      steps=int(round(cfg.sim.duration_s / cfg.controller.dt_s)))
+
+
+def _bounded(values: np.ndarray, lim: Limits, what: str) -> str | None:
     """Why states (..., 5) [x, y, yaw, speed, steering] are outside the physical bounds, or None."""
     if values.size == 0:
         return None
     if not np.isfinite(values).all():
         return f"{what}: not finite"
-    w, h = cfg.scenario.area_m
-    v = cfg.vehicle
+    w, h = lim.area_m
     x, y, speed, steer = values[..., 0], values[..., 1], values[..., 3], values[..., 4]
     if x.min() < -AREA_SLACK_M or x.max() > w + AREA_SLACK_M or y.min() < -AREA_SLACK_M or y.max() > h + AREA_SLACK_M:
         return f"{what}: a position outside the area ({w:g} x {h:g} m, +-{AREA_SLACK_M:g} m)"
-    vmax = SPEED_SLACK * max(v.max_speed_mps, abs(v.min_speed_mps))
-    if np.abs(speed).max() > vmax:
-        return f"{what}: a speed of {np.abs(speed).max():.3g} m/s (at most {vmax:.3g})"
-    if np.abs(steer).max() > v.max_steering_rad + STEERING_SLACK_RAD:
-        return f"{what}: a steering angle of {np.abs(steer).max():.3g} rad (at most {v.max_steering_rad:g})"
+    if np.abs(speed).max() > lim.max_speed_mps:
+        return f"{what}: a speed of {np.abs(speed).max():.3g} m/s (at most {lim.max_speed_mps:.3g})"
+    if np.abs(steer).max() > lim.max_steering_rad:
+        return f"{what}: a steering angle of {np.abs(steer).max():.3g} rad (at most {lim.max_steering_rad:.3g})"
     return None
 
 
@@ -52,27 +73,26 @@ def _plausible_step(step: int, now: int, before: int, after: int) -> str | None:
     return None
 
 
-def command_problem(cmd: Command, key_vehicle: int | None, n: int, lab_step: int, cfg: Config) -> str | None:
+def command_problem(cmd: Command, key_vehicle: int | None, lab_step: int, lim: Limits) -> str | None:
     """A command on vehicle ``key_vehicle``'s key while the lab is at ``lab_step``. It belongs to a step whose
     state list went out (none later), not older than a horizon (a plant keeps the newest); its timing is the
     controller's; its inputs and plan are within the vehicle's bounds."""
-    if key_vehicle is None or cmd.vehicle_id != key_vehicle or not 0 <= key_vehicle < n or cmd.inputs.ndim != 2:
+    if key_vehicle is None or cmd.vehicle_id != key_vehicle or not 0 <= key_vehicle < lim.n or cmd.inputs.ndim != 2:
         return f"command for vehicle {cmd.vehicle_id} on the key of {key_vehicle}"
-    dt_ns = int(round(cfg.controller.dt_s * 1e9))
-    problem = _plausible_step(cmd.step, lab_step, cfg.controller.horizon_steps, 0)
+    problem = _plausible_step(cmd.step, lab_step, lim.horizon_steps, 0)
     if problem:
         return f"command of {problem}"
-    if cmd.dt_ns != dt_ns or cmd.start_time_ns != cmd.step * dt_ns:
-        return f"command timing {cmd.start_time_ns} + k {cmd.dt_ns} ns (expected step x {dt_ns} ns)"
-    if cmd.inputs.shape[1] != 2 or not 0 < len(cmd.inputs) <= cfg.controller.horizon_steps + 1:
+    if cmd.dt_ns != lim.dt_ns or cmd.start_time_ns != cmd.step * lim.dt_ns:
+        return f"command timing {cmd.start_time_ns} + k {cmd.dt_ns} ns (expected step x {lim.dt_ns} ns)"
+    if cmd.inputs.shape[1] != 2 or not 0 < len(cmd.inputs) <= lim.horizon_steps + 1:
         return f"command inputs of shape {cmd.inputs.shape}"
     padded = np.zeros((len(cmd.inputs), 5))
     padded[:, 3:] = cmd.inputs
-    padded[:, :2] = cfg.scenario.area_m[0] / 2, cfg.scenario.area_m[1] / 2
-    return _bounded(padded, cfg, "command inputs") or _bounded(cmd.plan, cfg, "command plan")
+    padded[:, :2] = lim.area_m[0] / 2, lim.area_m[1] / 2
+    return _bounded(padded, lim, "command inputs") or _bounded(cmd.plan, lim, "command plan")
 
 
-def plan_problem(msg: PlanMessage, key_sender: int | None, n: int, step: int, cfg: Config) -> str | None:
+def plan_problem(msg: PlanMessage, key_sender: int | None, step: int, lim: Limits) -> str | None:
     """A protocol message on ``key_sender``'s egress or link key while the receiver is at ``step``: a round of
     the previous, the current or the next step (an agent that got its state list first), of a sub-graph the
     sender is in, with plans within bounds."""
@@ -82,14 +102,14 @@ def plan_problem(msg: PlanMessage, key_sender: int | None, n: int, step: int, cf
     if problem:
         return f"plan message of {problem}"
     ids = msg.vehicle_ids
-    if len(ids) > n or (len(ids) and (ids.min() < 0 or ids.max() >= n)) or len(np.unique(ids)) != len(ids):
-        return f"vehicle ids {ids.tolist()[:8]} (expected distinct ids 0..{n - 1})"
+    if len(ids) > lim.n or (len(ids) and (ids.min() < 0 or ids.max() >= lim.n)) or len(np.unique(ids)) != len(ids):
+        return f"vehicle ids {ids.tolist()[:8]} (expected distinct ids 0..{lim.n - 1})"
     if not 0 <= msg.outer <= MAX_COUNT or not 0 <= msg.round <= MAX_COUNT:
         return f"outer iteration {msg.outer}, round {msg.round} (expected 0..{MAX_COUNT})"
-    return _bounded(msg.plans, cfg, "plans")
+    return _bounded(msg.plans, lim, "plans")
 
 
-def metrics_problem(m: AgentMetrics, lab_step: int, cfg: Config) -> str | None:
+def metrics_problem(m: AgentMetrics, lab_step: int) -> str | None:
     """An agent's metrics while the lab is at ``lab_step``: of a step that began, with counts within the
     protocol's limits and times within an hour."""
     problem = _plausible_step(m.step, lab_step, lab_step, 0)
@@ -105,18 +125,17 @@ def metrics_problem(m: AgentMetrics, lab_step: int, cfg: Config) -> str | None:
     return None
 
 
-def states_problem(msg: VehicleStates, n: int, last_step: int, cfg: Config) -> str | None:
+def states_problem(msg: VehicleStates, last_step: int, lim: Limits) -> str | None:
     """A state list for an agent that answered up to ``last_step``: from the lab, newer, of a step of the run
     (its simulated time the step's), poses within the area and at most a second old."""
     if msg.sender != "lab":
         return f"state list from {msg.sender!r} (expected the lab)"
-    if msg.states.shape != (n, 5):
-        return f"state list of shape {msg.states.shape}, expected ({n}, 5)"
-    steps = int(round(cfg.sim.duration_s / cfg.controller.dt_s))
-    if msg.step <= last_step or msg.step > steps:
-        return f"state list of step {msg.step} (at step {last_step}; the run has {steps})"
-    if msg.sim_time_ns != msg.step * int(round(cfg.controller.dt_s * 1e9)):
+    if msg.states.shape != (lim.n, 5):
+        return f"state list of shape {msg.states.shape}, expected ({lim.n}, 5)"
+    if msg.step <= last_step or msg.step > lim.steps:
+        return f"state list of step {msg.step} (at step {last_step}; the run has {lim.steps})"
+    if msg.sim_time_ns != msg.step * lim.dt_ns:
         return f"state list of step {msg.step} at simulated time {msg.sim_time_ns} ns"
     if not 0 <= msg.pose_age_ns <= MAX_POSE_AGE_NS:
         return f"poses {msg.pose_age_ns} ns old (expected 0..1 s)"
-    return _bounded(msg.states, cfg, "states")
+    return _bounded(msg.states, lim, "states")

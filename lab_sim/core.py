@@ -146,6 +146,7 @@ class LabCore:
         self.alive: set[Node] = set()
         self.ever_alive: set[Node] = set()
         self.lost: set[Node] = set()
+        self.limits = sanity.Limits.of(cfg, scenario)  # what a message of this run may hold
         self.losses: list[dict[str, Any]] = []  # liveliness events: an agent lost or back, when
         self._lost_in_step: set[Node] = set()  # lost at any time during the current step (a rejoin within it too)
         self.step = -1
@@ -228,19 +229,19 @@ class LabCore:
     def command_problem(self, key_vehicle: int | None, cmd: Command) -> str | None:
         """Why a command received on vehicle ``key_vehicle``'s key is refused (:func:`common.sanity.command_problem`),
         or None."""
-        return sanity.command_problem(cmd, key_vehicle, self.n, self.step, self.cfg)
+        return sanity.command_problem(cmd, key_vehicle, self.step, self.limits)
 
     def plan_problem(self, key_sender: int | None, msg: PlanMessage) -> str | None:
         """Why a protocol message on ``key_sender``'s egress key is refused, or None."""
         if self.node_of(Node.agent(key_sender) if key_sender is not None else None) is None:
             return f"a plan message on the key of {key_sender}, not an agent of this run"
-        return sanity.plan_problem(msg, key_sender, self.n, self.step, self.cfg)
+        return sanity.plan_problem(msg, key_sender, self.step, self.limits)
 
     def metrics_problem(self, node: Node | None, m: AgentMetrics) -> str | None:
         """Why metrics received on ``node``'s key are refused, or None."""
         if self.node_of(node) is None or (node.is_agent and m.sender != node.wire):  # type: ignore[union-attr]
             return f"metrics of {m.sender} on the key of {node}"
-        return sanity.metrics_problem(m, self.step, self.cfg)
+        return sanity.metrics_problem(m, self.step)
 
     def apply_command(self, cmd: Command, sim_now_ns: int) -> bool:
         """A command reached its vehicle at simulated time ``sim_now_ns``; True if the plant took it."""

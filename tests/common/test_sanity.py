@@ -8,9 +8,11 @@ import pytest
 from common import sanity
 from common.config import build_config
 from common.messages import PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.scenario import Scenario, formation
 
 CFG = build_config({}, [])
 N, HORIZON, DT_NS = 4, CFG.controller.horizon_steps, int(CFG.controller.dt_s * 1e9)
+LIM = sanity.Limits.of(CFG, formation(N, 1, CFG))
 
 
 def _plan(x0: float = 1.0) -> np.ndarray:
@@ -43,13 +45,13 @@ def _states(step: int = 6) -> VehicleStates:
 
 
 def test_real_messages_pass():
-    assert sanity.command_problem(_command(), 1, N, 5, CFG) is None
-    assert sanity.command_problem(_command(3), 1, N, 5, CFG) is None  # late, but a plant keeps the newest
-    assert sanity.plan_problem(_plan_message(), 1, N, 5, CFG) is None
-    assert sanity.plan_problem(_plan_message(6), 1, N, 5, CFG) is None  # a neighbour that is a step ahead
-    assert sanity.metrics_problem(_metrics(), 5, CFG) is None
-    assert sanity.states_problem(_states(), N, 5, CFG) is None
-    assert sanity.states_problem(_states(0), N, -1, CFG) is None  # the first one
+    assert sanity.command_problem(_command(), 1, 5, LIM) is None
+    assert sanity.command_problem(_command(3), 1, 5, LIM) is None  # late, but a plant keeps the newest
+    assert sanity.plan_problem(_plan_message(), 1, 5, LIM) is None
+    assert sanity.plan_problem(_plan_message(6), 1, 5, LIM) is None  # a neighbour that is a step ahead
+    assert sanity.metrics_problem(_metrics(), 5) is None
+    assert sanity.states_problem(_states(), 5, LIM) is None
+    assert sanity.states_problem(_states(0), -1, LIM) is None  # the first one
 
 
 @pytest.mark.parametrize("cmd, why", [
@@ -63,7 +65,7 @@ def test_real_messages_pass():
     (replace(_command(), plan=_plan(50.0)), "outside the area"),
 ])
 def test_forged_commands_are_refused(cmd, why):
-    problem = sanity.command_problem(cmd, 1, N, 5, CFG)
+    problem = sanity.command_problem(cmd, 1, 5, LIM)
     assert problem is not None and why in problem, problem
 
 
@@ -78,7 +80,7 @@ def test_forged_commands_are_refused(cmd, why):
     (replace(_plan_message(), plans=np.stack([_plan(0.5), _plan(1e6), _plan(2.0)])), "outside the area"),
 ])
 def test_forged_plans_are_refused(msg, why):
-    problem = sanity.plan_problem(msg, 1, N, 5, CFG)
+    problem = sanity.plan_problem(msg, 1, 5, LIM)
     assert problem is not None and why in problem, problem
 
 
@@ -90,7 +92,7 @@ def test_forged_plans_are_refused(msg, why):
     (_metrics(6), "step"),
 ])
 def test_forged_metrics_are_refused(m, why):
-    problem = sanity.metrics_problem(m, 5, CFG)
+    problem = sanity.metrics_problem(m, 5)
     assert problem is not None and why in problem, problem
 
 
@@ -104,5 +106,12 @@ def test_forged_metrics_are_refused(m, why):
     (replace(_states(), states=np.ones((3, 5))), "shape"),
 ])
 def test_forged_state_lists_are_refused(msg, why):
-    problem = sanity.states_problem(msg, N, 5, CFG)
+    problem = sanity.states_problem(msg, 5, LIM)
     assert problem is not None and why in problem, problem
+
+
+def test_the_bounds_are_the_scenarios_area_not_the_configs():
+    big = Scenario((10.0, 6.0), ((1.0, 1.0, 0.0),) * N, ((9.0, 5.0, 0.0),) * N, 0.0, 1, "test")
+    far = replace(_states(), states=np.tile([9.5, 5.5, 0.0, 0.3, 0.0], (N, 1)))
+    assert sanity.states_problem(far, 5, sanity.Limits.of(CFG, big)) is None
+    assert "outside the area" in sanity.states_problem(far, 5, LIM)  # the 4 x 4 m formation
