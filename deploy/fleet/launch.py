@@ -368,20 +368,9 @@ def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list
         sdk()  # the optional extra is installed
 
 
-def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
-              quiet: bool = False, kills: list[tuple[int, int]] | None = None,
-              on_started: Any = None, foxglove_port: int | None = None, overwrite: bool = False,
-              inventory: Inventory | None = None) -> dict[str, Any]:
-    """Run a fleet to completion and return the summary (also written to out/summary.json).
-
-    foxglove_port: serve the live view (:mod:`deploy.foxglove.live`) on this port (0: any free one).
-    overwrite: replace the run ``out`` holds (default: refuse such a folder, :func:`common.runspec.claim_run_dir`).
-    inventory: the hosts the agents run on (:mod:`deploy.fleet.hosts`); None: every process here, on 127.0.0.1.
-
-    kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
-    that step. on_started: called with the :class:`Fleet` once every process is up (tests).
-    """
-    _check_options(cfg, scenario, controller, kills or [], foxglove_port)
+def _new_run(cfg: Config, scenario: Scenario, controller: str, out: Path, overwrite: bool,
+             inventory: Inventory | None) -> tuple[RunSpec, dict[str, Credential]]:
+    """The run's folder, spec (the router on the inventory's lab address, or 127.0.0.1) and credentials."""
     address = inventory.lab_address if inventory is not None else "127.0.0.1"
     try:
         port = free_tcp_port(address)
@@ -396,6 +385,24 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
                    hosts=inventory.placement() if inventory is not None else {})
     credentials = make_credentials(out, controller_nodes(controller, scenario.n)) if cfg.lab.access_control else {}
     spec.write(out / "run_spec.json")
+    return spec, credentials
+
+
+def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeout_s: float | None = None,
+              quiet: bool = False, kills: list[tuple[int, int]] | None = None,
+              on_started: Any = None, foxglove_port: int | None = None, overwrite: bool = False,
+              inventory: Inventory | None = None) -> dict[str, Any]:
+    """Run a fleet to completion and return the summary (also written to out/summary.json).
+
+    foxglove_port: serve the live view (:mod:`deploy.foxglove.live`) on this port (0: any free one).
+    overwrite: replace the run ``out`` holds (default: refuse such a folder, :func:`common.runspec.claim_run_dir`).
+    inventory: the hosts the agents run on (:mod:`deploy.fleet.hosts`); None: every process here, on 127.0.0.1.
+
+    kills: fault injection, (agent id, step): SIGKILL that agent's process once the lab reports
+    that step. on_started: called with the :class:`Fleet` once every process is up (tests).
+    """
+    _check_options(cfg, scenario, controller, kills or [], foxglove_port)
+    spec, credentials = _new_run(cfg, scenario, controller, out, overwrite, inventory)
     if timeout_s is None:
         timeout_s = 120 + cfg.sim.duration_s * (cfg.lab.time_scale if cfg.lab.clock == "realtime" else 6.0)
     fleet = Fleet(spec, out, quiet, foxglove_port, credentials, inventory)

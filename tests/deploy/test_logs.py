@@ -29,7 +29,7 @@ from deploy.cli import main
 from deploy.fleet.launch import run_fleet
 from deploy.logs.reader import open_run_log, read_log
 from deploy.logs.replay import ReplaySchedule
-from deploy.logs.report import compare, recompute
+from deploy.logs.report import LAUNCHER_KEYS, compare, recompute
 from deploy.logs.rerun import rerun
 from lab_sim.recorder import McapRecorder
 
@@ -62,7 +62,7 @@ def test_report_reproduces_the_runs_own_summary(which, request, tmp_path, capsys
     assert "equal to" in capsys.readouterr().out
     ours = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert compare(ours, summary) == []
-    lab_keys = set(summary) - {"processes", "process_failures", "exit_statuses", "memory_mb", "startup_s"}
+    lab_keys = set(summary) - set(LAUNCHER_KEYS)
     assert lab_keys == set(ours)
     for name in ("trajectories", "deviation", "computation", "synchronization", "delays"):
         png = tmp_path / "rep" / f"{name}.png"
