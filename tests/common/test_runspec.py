@@ -1,0 +1,57 @@
+"""A fleet process's run spec and credential: on standard input (the launcher) or beside the spec (by hand)."""
+
+import io
+import json
+
+import pytest
+
+from common.access import make_credentials
+from common.config import build_config
+from common.errors import ConfigError
+from common.nodes import controller_nodes
+from common.runspec import RunSpec, process_input, process_input_line
+from common.scenario import formation
+
+
+def _spec(tmp_path, overrides=()):
+    cfg = build_config({}, list(overrides))
+    return RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, formation(2, 1, cfg), tmp_path, hosts={"1": "node1"})
+
+
+def test_the_launchers_line_gives_the_spec_and_credential(tmp_path):
+    spec = _spec(tmp_path)
+    cred = make_credentials(tmp_path, controller_nodes("scdmpc", 2))["agent-1"]
+    got, got_cred = process_input("-", "agent-1", io.StringIO(process_input_line(spec, cred).decode()))
+    assert got == spec and got_cred == cred and got.hosts == {"1": "node1"}
+
+
+def test_a_spec_file_reads_the_credential_beside_it(tmp_path):
+    spec = _spec(tmp_path)
+    creds = make_credentials(tmp_path, controller_nodes("scdmpc", 2))
+    spec.write(tmp_path / "run_spec.json")
+    assert process_input(str(tmp_path / "run_spec.json"), "agent-0") == (spec, creds["agent-0"])
+    (tmp_path / "credentials" / "agent-0.json").unlink()
+    with pytest.raises(ConfigError, match="agent-0.json"):
+        process_input(str(tmp_path / "run_spec.json"), "agent-0")
+
+
+@pytest.mark.parametrize("line, why", [
+    ("", "expected one JSON line"),
+    ("[1, 2]", "expected one JSON line"),
+    ('{"spec": 3}', "run spec on standard input"),
+    ("{not json", "expected one JSON line"),
+])
+def test_a_bad_line_is_one_line_error(line, why):
+    with pytest.raises(ConfigError, match=why):
+        process_input("-", "agent-0", io.StringIO(line + "\n"))
+
+
+def test_access_control_needs_a_credential(tmp_path):
+    line = json.dumps({"spec": _spec(tmp_path).to_dict(), "credential": None})
+    with pytest.raises(ConfigError, match="no credential"):
+        process_input("-", "agent-0", io.StringIO(line))
+    off = json.dumps({"spec": _spec(tmp_path, ["lab.access_control=false"]).to_dict(), "credential": None})
+    assert process_input("-", "agent-0", io.StringIO(off))[1] is None
+    bad = json.dumps({"spec": _spec(tmp_path).to_dict(), "credential": {"user": "agent-0"}})
+    with pytest.raises(ConfigError, match="a user and a password"):
+        process_input("-", "agent-0", io.StringIO(bad))
