@@ -64,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--freezes", type=int, default=4, help="chaos: agent freeze cases (default 4)")
     p.add_argument("--lab-kills", type=int, default=4, help="chaos: lab kill cases (default 4)")
     p.add_argument("--floods", type=int, default=1, help="chaos: flood cases (default 1)")
+    p.add_argument("--against", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="solvers: compare the config's solver settings with these overrides (repeatable) instead of "
+                        "interpreted with compiled")
 
 
 def _pin(cores: int) -> str:
