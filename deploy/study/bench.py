@@ -148,6 +148,7 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
     import threading
 
     from common.codec import encode
+    from common.errors import ConfigError
     from common.keys import Keys
     from common.messages import PlanMessage
     from common.runspec import RunSpec
@@ -199,8 +200,11 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
                 payloads = []
                 for i in range(n):
                     ids = np.array(sorted({i, (i + 1) % n, (i + 2) % n, (i + 3) % n}), dtype=np.int64)
+                    # plausible plans (inside the area, within the vehicles' limits): the lab checks every message
+                    plans = np.random.default_rng(i).uniform([1.0, 1.0, -3.0, 0.0, -0.5], [3.0, 3.0, 3.0, 0.8, 0.5],
+                                                             size=(len(ids), cfg.controller.horizon_steps + 1, 5))
                     payloads.append(encode(PlanMessage(sender=i, step=0, outer=0, round=0, phase=0, vehicle_ids=ids,
-                                                       plans=np.random.default_rng(i).normal(size=(len(ids), 16, 5)))))
+                                                       plans=plans)))
                 period = 1.0 / rate
                 sent = 0
                 start = time.monotonic()
@@ -221,6 +225,8 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
             fleet.shutdown()
         with lock:
             arr = np.array(added)
+        if arr.size == 0:
+            raise ConfigError(f"bench relay: the lab delivered none of {sent} messages; see {out / 'logs' / 'lab.log'}")
         rows.append({"vehicles": n, "msgs_per_agent_step": per_agent, "egress_per_s": rate, "sent": sent,
                      "delivered": int(arr.size), "eth_delay_ms": args.eth_delay,
                      "added_p50_ms": float(np.percentile(arr, 50)), "added_p99_ms": float(np.percentile(arr, 99)),
