@@ -165,8 +165,10 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
 
     rows = []
     for n in args.vehicles or [16]:
-        # the bench plays every agent from one session: without access control (which would refuse that)
-        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}", "lab.access_control=false"])
+        # the bench plays every agent from one session: without access control (which would refuse that); it never
+        # answers, and the lab is to stay at step 0, where the step of its messages is plausible (common/sanity.py)
+        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}", "lab.access_control=false",
+                                        "lab.step_timeout_s=600"])
         per_agent = _messages_per_agent_step(n)
         rate = per_agent * n / cfg.controller.dt_s
         out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")
