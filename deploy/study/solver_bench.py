@@ -68,32 +68,17 @@ def bench_solvers(args: argparse.Namespace) -> list[dict]:
     rows = []
     for (m, slots, tube), recorded in sorted(calls.items()):
         picked = [recorded[int(i)] for i in np.linspace(0, len(recorded) - 1, min(MAX_PER_PROBLEM, len(recorded)))]
-        interpreted = MultiVehicleOcp(model, cfg.controller, m, None, slots, tube=tube)
-        if against is not None:
-            other = MultiVehicleOcp(model, against.controller, m, None, slots, tube=tube)
-            rows.append(_settings_row(m, slots, tube, interpreted, other, picked, args.against))
-            continue
+        base = MultiVehicleOcp(model, cfg.controller, m, None, slots, tube=tube)
         t0 = time.perf_counter()
-        compiled = MultiVehicleOcp(model, cfg.controller, m, None, slots, tube=tube, source=build)
+        other = MultiVehicleOcp(model, (against or cfg).controller, m, None, slots, tube=tube,
+                                source=None if against is not None else build)
         ready_s = time.perf_counter() - t0
-        t_int, t_comp, ratios, diffs, same_iter = [], [], [], [], 0
-        for k, (a, kw) in enumerate(picked):
-            pair = (interpreted, compiled) if k % 2 == 0 else (compiled, interpreted)
-            results = {id(o): o.solve(*a, **kw) for o in pair}
-            ri, rc = results[id(interpreted)], results[id(compiled)]
-            t_int.append(ri.solve_time_s * 1e3)
-            t_comp.append(rc.solve_time_s * 1e3)
-            ratios.append(rc.solve_time_s / ri.solve_time_s)
-            diffs.append(float(np.abs(ri.states - rc.states).max()))
-            same_iter += ri.iterations == rc.iterations
-        row = {"vehicles": m, "slots": slots, "tube": tube, "solver": interpreted.solver_name, "problems": len(picked),
-               "interpreted_median_ms": round(float(np.median(t_int)), 2),
-               "interpreted_p99_ms": round(float(np.percentile(t_int, 99)), 2),
-               "compiled_median_ms": round(float(np.median(t_comp)), 2),
-               "compiled_p99_ms": round(float(np.percentile(t_comp, 99)), 2),
-               "ratio_median": round(float(np.median(ratios)), 3),
-               "same_iterations": f"{same_iter}/{len(picked)}", "max_state_diff": f"{max(diffs):.1e}",
-               "compiled_ready_s": round(ready_s, 2)}
+        a_name, b_name = ("base", "against") if against is not None else ("interpreted", "compiled")
+        row = {"vehicles": m, "slots": slots, "tube": tube, "solver": base.solver_name, "problems": len(picked),
+               **({"against": " ".join(args.against)} if against is not None else {}),
+               **_interleaved(base, other, picked, a_name, b_name)}
+        if against is None:
+            row["compiled_ready_s"] = round(ready_s, 2)
         rows.append(row)
         print(f"solvers: {row}", file=sys.stderr)
     if against is None:
@@ -101,32 +86,30 @@ def bench_solvers(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _settings_row(m: int, slots: int, tube: bool, base: MultiVehicleOcp, other: MultiVehicleOcp, picked: list,
-                  against: list[str]) -> dict:
-    """One problem size solved with the config's settings and with ``against``, interleaved."""
-    times: dict[int, list[float]] = {id(base): [], id(other): []}
-    iters: dict[int, list[int]] = {id(base): [], id(other): []}
-    ratios, diffs, same_status = [], [], 0
-    for k, (a, kw) in enumerate(picked):
-        pair = (base, other) if k % 2 == 0 else (other, base)
-        results = {id(o): o.solve(*a, **kw) for o in pair}
+def _interleaved(a: MultiVehicleOcp, b: MultiVehicleOcp, picked: list, a_name: str, b_name: str) -> dict:
+    """Each recorded problem solved by ``a`` and ``b`` in alternating order: their medians and p99, the median of the
+    per-problem ratios, iterations, whether they converged alike, and how far apart their solutions are."""
+    times: dict[int, list[float]] = {id(a): [], id(b): []}
+    iters: dict[int, list[int]] = {id(a): [], id(b): []}
+    ratios, diffs, same_iter, same_status = [], [], 0, 0
+    for k, (args, kw) in enumerate(picked):
+        pair = (a, b) if k % 2 == 0 else (b, a)
+        results = {id(o): o.solve(*args, **kw) for o in pair}
         for o in pair:
             times[id(o)].append(results[id(o)].solve_time_s * 1e3)
             iters[id(o)].append(results[id(o)].iterations)
-        rb, ro = results[id(base)], results[id(other)]
-        ratios.append(ro.solve_time_s / rb.solve_time_s)
-        diffs.append(float(np.abs(rb.states - ro.states).max()))
-        same_status += rb.success == ro.success
-    row = {"vehicles": m, "slots": slots, "tube": tube, "solver": base.solver_name, "problems": len(picked),
-           "against": " ".join(against),
-           "base_median_ms": round(float(np.median(times[id(base)])), 2),
-           "base_p99_ms": round(float(np.percentile(times[id(base)], 99)), 2),
-           "against_median_ms": round(float(np.median(times[id(other)])), 2),
-           "against_p99_ms": round(float(np.percentile(times[id(other)], 99)), 2),
-           "ratio_median": round(float(np.median(ratios)), 3),
-           "base_iterations_median": float(np.median(iters[id(base)])),
-           "against_iterations_median": float(np.median(iters[id(other)])),
-           "same_convergence": f"{same_status}/{len(picked)}",
-           "state_diff_p50": f"{np.median(diffs):.1e}", "state_diff_max": f"{max(diffs):.1e}"}
-    print(f"solvers: {row}", file=sys.stderr)
-    return row
+        ra, rb = results[id(a)], results[id(b)]
+        ratios.append(rb.solve_time_s / ra.solve_time_s)
+        diffs.append(float(np.abs(ra.states - rb.states).max()))
+        same_iter += ra.iterations == rb.iterations
+        same_status += ra.success == rb.success
+    out: dict = {}
+    for o, name in ((a, a_name), (b, b_name)):
+        out[f"{name}_median_ms"] = round(float(np.median(times[id(o)])), 2)
+        out[f"{name}_p99_ms"] = round(float(np.percentile(times[id(o)], 99)), 2)
+    out["ratio_median"] = round(float(np.median(ratios)), 3)
+    for o, name in ((a, a_name), (b, b_name)):
+        out[f"{name}_iterations_median"] = float(np.median(iters[id(o)]))
+    out.update({"same_iterations": f"{same_iter}/{len(picked)}", "same_convergence": f"{same_status}/{len(picked)}",
+                "state_diff_p50": f"{np.median(diffs):.1e}", "max_state_diff": f"{max(diffs):.1e}"})
+    return out
