@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from common.config import load_config
+from common.families import family_scenario
 from common.files import write_json_atomic
 from common.keys import replay_control
 from common.scenario import formation
@@ -133,10 +134,11 @@ def bench_scaling(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _messages_per_agent_step(n: int) -> float:
-    """Protocol messages one agent sends per step in closed loop (measured on the in-process sim)."""
-    short = load_config(None, ["sim.duration_s=4"])
-    out = inprocess.simulate(formation(n, 1, short), short, "scdmpc")
+def _messages_per_agent_step(n: int, config: Path | None = None, overrides: tuple[str, ...] | list[str] = ()) -> float:
+    """Protocol messages one agent sends per step in closed loop (measured on the in-process sim, the formation family:
+    up to 20 vehicles)."""
+    short = load_config(config, [*overrides, "sim.duration_s=4"])
+    out = inprocess.simulate(family_scenario("formation", n, 1, short), short, "scdmpc")
     return out.messages / out.summary["steps"] / n
 
 
@@ -169,12 +171,12 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
         # answers, and the lab is to stay at step 0, where the step of its messages is plausible (common/sanity.py)
         cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}", "lab.access_control=false",
                                         "lab.step_timeout_s=600"])
-        per_agent = _messages_per_agent_step(n)
+        per_agent = _messages_per_agent_step(n, args.config, args.overrides)
         rate = per_agent * n / cfg.controller.dt_s
         out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")
         out.mkdir(parents=True)
-        spec = RunSpec(f"bench{secrets.token_hex(3)}", endpoint(free_tcp_port()), "scdmpc", cfg, formation(n, 1, cfg),
-                       out)
+        spec = RunSpec(f"bench{secrets.token_hex(3)}", endpoint(free_tcp_port()), "scdmpc", cfg,
+                       family_scenario("formation", n, 1, cfg), out)
         spec.write(out / "run_spec.json")
         keys = Keys(spec.run_id)
         fleet = Fleet(spec, out, quiet=True)
