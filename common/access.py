@@ -54,10 +54,8 @@ class Credential:
         return Credential(d["user"], d["password"])
 
 
-def user_of(node: Node | str) -> str:
-    """The user name of a node (``agent-<i>``, ``central``, ``lab``) or of the operator (``"operator"``)."""
-    if isinstance(node, str):
-        return node
+def user_of(node: Node) -> str:
+    """The user name of a node: ``agent-<i>``, ``central``, ``lab``."""
     return f"agent-{node.vehicle}" if node.is_agent else node.kind.value
 
 
@@ -107,7 +105,7 @@ def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, 
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
 
-    def grant(user: str, put: list[str], sub: list[str], token: list[str], query: list[str] = ()) -> None:  # type: ignore[assignment]
+    def grant(user: str, put: list[str], sub: list[str], token: list[str], query: tuple[str, ...] = ()) -> None:
         rid = user.replace("-", "_")
         mine = [
             _rule(f"{rid}_put", ["put", "delete"], put),
@@ -122,7 +120,7 @@ def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, 
         if token:
             mine.append(_rule(f"{rid}_token", ["liveliness_token"], token))
         if query:
-            mine.append(_rule(f"{rid}_query", ["query"], list(query)))
+            mine.append(_rule(f"{rid}_query", ["query"], list(query)))  # the operator's netem requests
             mine.append(_rule(f"{rid}_reply", ["reply"], list(query), ("egress",)))
         rules.extend(mine)
         subjects.append({"id": f"{rid}_subject", "usernames": [user]})
@@ -135,5 +133,5 @@ def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, 
             put = [keys.egress(node), keys.command(node.vehicle), keys.metrics(node)]
             grant(user_of(node), put + ([f"{p}/eth/{node.name}/*"] if direct else []),
                   [keys.state(node), f"{p}/eth/*/{node.name}"], [keys.agent_alive(node)])
-    grant(OPERATOR, [keys.control()], [f"{p}/**"], [], [keys.netem()])
+    grant(OPERATOR, [keys.control()], [f"{p}/**"], [], (keys.netem(),))
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -57,9 +57,14 @@ def _bounded(values: np.ndarray, lim: Limits, what: str) -> str | None:
     if not np.isfinite(values).all():
         return f"{what}: not finite"
     w, h = lim.area_m
-    x, y, speed, steer = values[..., 0], values[..., 1], values[..., 3], values[..., 4]
+    x, y = values[..., 0], values[..., 1]
     if x.min() < -AREA_SLACK_M or x.max() > w + AREA_SLACK_M or y.min() < -AREA_SLACK_M or y.max() > h + AREA_SLACK_M:
         return f"{what}: a position outside the area ({w:g} x {h:g} m, +-{AREA_SLACK_M:g} m)"
+    return _inputs_bounded(values[..., 3], values[..., 4], lim, what)
+
+
+def _inputs_bounded(speed: np.ndarray, steer: np.ndarray, lim: Limits, what: str) -> str | None:
+    """Why speeds and steering angles (finite) exceed the vehicles' limits, or None."""
     if np.abs(speed).max() > lim.max_speed_mps:
         return f"{what}: a speed of {np.abs(speed).max():.3g} m/s (at most {lim.max_speed_mps:.3g})"
     if np.abs(steer).max() > lim.max_steering_rad:
@@ -86,10 +91,10 @@ def command_problem(cmd: Command, key_vehicle: int | None, lab_step: int, lim: L
         return f"command timing {cmd.start_time_ns} + k {cmd.dt_ns} ns (expected step x {lim.dt_ns} ns)"
     if cmd.inputs.shape[1] != 2 or not 0 < len(cmd.inputs) <= lim.horizon_steps + 1:
         return f"command inputs of shape {cmd.inputs.shape}"
-    padded = np.zeros((len(cmd.inputs), 5))
-    padded[:, 3:] = cmd.inputs
-    padded[:, :2] = lim.area_m[0] / 2, lim.area_m[1] / 2
-    return _bounded(padded, lim, "command inputs") or _bounded(cmd.plan, lim, "command plan")
+    if not np.isfinite(cmd.inputs).all():
+        return "command inputs: not finite"
+    return _inputs_bounded(cmd.inputs[:, 0], cmd.inputs[:, 1], lim, "command inputs") \
+        or _bounded(cmd.plan, lim, "command plan")
 
 
 def plan_problem(msg: PlanMessage, key_sender: int | None, step: int, lim: Limits) -> str | None:

@@ -100,6 +100,8 @@ def load_inventory(path: Path, controller: str, n_vehicles: int) -> Inventory:
         raise ConfigError(f"--hosts {path}: hosts: expected tables [hosts.NAME]")
     for name, h in tables.items():
         where = f"--hosts {path}: hosts.{name}"
+        if name == LAB_HOST:
+            raise ConfigError(f"{where}: the name {LAB_HOST!r} is the lab's machine; choose another")
         if not isinstance(h, dict):
             raise ConfigError(f"{where}: expected a table")
         extra = set(h) - {"address", "prefix", "python", "agents"}
@@ -123,7 +125,5 @@ def load_inventory(path: Path, controller: str, n_vehicles: int) -> Inventory:
                 raise ConfigError(f"{where}.agents: {node.name} is also placed on {placed[node]}")
             placed[node] = name
             host_nodes.append(node)
-        if name == LAB_HOST:
-            raise ConfigError(f"{where}: the name {LAB_HOST!r} is the lab's machine; choose another")
         hosts.append(Host(name, _address(h.get("address"), f"{where}.address"), tuple(prefix), python, tuple(host_nodes)))
     return Inventory(lab_address, port, tuple(hosts))

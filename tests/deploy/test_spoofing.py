@@ -7,6 +7,7 @@ receivers (common/sanity.py) and recorded as refused. An anonymous client cannot
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -53,11 +54,10 @@ def _attacks(keys, step: int, horizon: int, dt_ns: int) -> list[tuple[str, bytes
            (keys.progress(), b"[]", "the progress key"),
            (keys.netem(), json.dumps({"target": "eth", "loss": 1.0}).encode(), "the netem key")]
     # on its own keys: what the receivers must refuse (future steps, absurd values)
-    for k in (2, 10, 10**9):
+    for k in (50, 1000, 10**9):  # far beyond any lag of the launcher's progress behind the lab's step
         abort = PlanMessage(sender=2, step=step + k, outer=0, round=0, phase=PHASE_ABORT, vehicle_ids=np.arange(N),
                             plans=np.zeros((0, horizon + 1, 5)))
         out.append((keys.egress(2), codec.encode(abort), f"an abort notice for step +{k}"))
-    import dataclasses
     out.append((keys.metrics(2), codec.encode(dataclasses.replace(metrics, sender=2)), "absurd own metrics"))
     return out
 
