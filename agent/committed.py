@@ -74,6 +74,7 @@ from common.scenario import ReferencePath
 
 TUBE_SLACK_M = 1e-3  # a verified plan keeps within rho + this of its committed plan
 SAFETY_SLACK_M = 1e-4  # ... and within this of the safety distance at the samples (the solver's tolerance)
+PARKED_SPEED_MPS = 0.05  # a vehicle within its goal tolerance, and its committed plan, slower than this is parked
 BETWEEN_SLACK_M = 5e-3  # ... and within this between the samples, where the OCP does not look (half the 1 cm that
 # the evaluation allows; the plant's arc differs from the straight line between samples by < 3 mm at the limits)
 
@@ -407,10 +408,15 @@ class CommittedAgent(SingleVehicleAgent):
         return bool(np.abs(new[:, :2] - old[:, :2]).max() > 1e-9)
 
     def _parked(self, q: int) -> bool:
-        """At rest within the goal tolerance: a cluster's OCP must not push it on (it cannot back up)."""
+        """Within the goal tolerance, slower than ``PARKED_SPEED_MPS`` and on a committed plan that is too: a
+        cluster's OCP must not push it on (it cannot back up). A real vehicle creeps the last millimetres to
+        where its plan stands (the µCar's speed lag and positioning noise: 1-2 cm/s for a second or two after it
+        stopped); a stricter limit let such a vehicle drop out of being parked, and a cluster's plan then pushed
+        it past its goal into the row behind it."""
         sc, state = self.cfg.scenario, self.s.states[q]
         goal = self.refs.trackers[q].path.points[-1, :3]
-        return bool(abs(state[SPEED]) < 0.01 and np.hypot(*(state[:2] - goal[:2])) <= sc.goal_tolerance_m
+        standing = max(abs(state[SPEED]), float(np.abs(self.s.committed[q][:, SPEED]).max())) < PARKED_SPEED_MPS
+        return bool(standing and np.hypot(*(state[:2] - goal[:2])) <= sc.goal_tolerance_m
                     and abs(np.remainder(state[2] - goal[2] + np.pi, 2 * np.pi) - np.pi) <= sc.goal_tolerance_rad)
 
     def _constraints(self) -> list[tuple[int, np.ndarray]]:

@@ -39,7 +39,8 @@ class VehicleConfig:
     rear_axle_to_cg_m: float = _f(0.075, "m", "distance rear axle to centre of gravity (l_r)", lo=0.0)
     max_speed_mps: float = _f(0.8, "m/s", "largest commanded speed", lo=0.01)
     min_speed_mps: float = _f(0.0, "m/s", "smallest commanded speed (0: no reversing)", lo=-1.0)
-    max_steering_rad: float = _f(0.6, "rad", "largest steering angle magnitude", lo=0.01, hi=1.4)
+    max_steering_rad: float = _f(0.5, "rad", "largest steering angle magnitude (the µCar turns as tightly as 0.557 rad; "
+                                 "0.5 leaves its trajectory controller room to correct)", lo=0.01, hi=1.4)
     max_acceleration_mps2: float = _f(0.64, "m/s^2", "limit of the commanded-speed rate", lo=0.01)
     max_steering_rate_radps: float = _f(2.0, "rad/s", "limit of the steering-angle rate", lo=0.01)
 
@@ -146,6 +147,14 @@ class ScenarioConfig:
     goal_tolerance_rad: float = _f(0.1, "rad", "... and this yaw error", lo=0.0)
     replan_after_s: float = _f(2.0, "s", "a vehicle resting at the end of its path outside the goal tolerance this long "
                                "gets a new reference path from where it stands (committed variant; 0: never)", lo=0.0, hi=600.0)
+    replan_off_path_m: float = _f(0.3, "m", "a vehicle farther than this from its reference path (where its progress is) "
+                                  "gets a new reference path from where it stands, e.g. one that cut across a loop of its "
+                                  "path (committed variant; 0: never)", lo=0.0, hi=10.0)
+    yield_clearance_m: float = _f(0.27, "m", "committed variant: a vehicle whose goal lies closer than this to the rest of "
+                                  "another vehicle's path waits before that path until the other has passed (a parked "
+                                  "vehicle cannot back out of the way; 0: never wait)", lo=0.0, hi=2.0)
+    yield_patience_s: float = _f(5.0, "s", "... unless the other has not progressed 5 cm along its path for this long "
+                                 "(a vehicle stuck elsewhere is not waited for)", lo=0.0, hi=3600.0)
     deadlock_window_s: float = _f(5.0, "s", "a vehicle off its goal that has not moved for this long is in a deadlock",
                                   lo=0.2, hi=3600.0)
     deadlock_motion_m: float = _f(0.02, "m", "... moved: left a circle of this radius around where it stands", lo=0.0,

@@ -67,14 +67,16 @@ class ReferencePath:
         """Distance [m] from xy to the nearest point of the whole path."""
         return float(np.sqrt(((self.points[:, :2] - xy) ** 2).sum(axis=1).min()))
 
-    def trajectory(self, s0: float, steps: int, dt_s: float) -> np.ndarray:
+    def trajectory(self, s0: float, steps: int, dt_s: float, stop_s: float | None = None) -> np.ndarray:
         """Reference [x, y, yaw, speed] (steps, 4) at times dt, 2 dt, ... from progress s0.
 
-        Progress advances along the speed profile (midpoint rule); yaw is continuous.
+        Progress advances along the speed profile (midpoint rule); yaw is continuous. ``stop_s``: the
+        reference stops there instead of at the goal (braking at the same deceleration).
         """
         s_k = np.empty(steps)
         s = s0
-        length, v_ref, two_a = self.length_m, self.speed_mps, 2 * self.decel_mps2
+        length = self.length_m if stop_s is None else min(max(stop_s, s0), self.length_m)
+        v_ref, two_a = self.speed_mps, 2 * self.decel_mps2
         for k in range(steps):  # scalar speed profile: v(s) = min(v_ref, sqrt(2 a (L - s)))
             v0 = min(v_ref, math.sqrt(two_a * max(length - s, 0.0)))
             s_mid = s + 0.5 * dt_s * v0
@@ -85,7 +87,7 @@ class ReferencePath:
             s_k[k] = s
         out = np.empty((steps, 4))
         out[:, :3] = self.pose_at(s_k)
-        out[:, 3] = self.speed_at(s_k)
+        out[:, 3] = np.minimum(self.speed_mps, np.sqrt(2 * self.decel_mps2 * np.clip(length - s_k, 0.0, None)))
         return out
 
 
@@ -318,6 +320,11 @@ class FleetReferences:
         self.replan = replan
         self._still_since: list[float | None] = [None] * len(paths)
         self.replans = 0
+        # vehicle -> the vehicles it waits for (their paths pass its goal), and where its reference stops meanwhile
+        self.waits_for: dict[int, tuple[int, ...]] = {}
+        self.stop_s: dict[int, float] = {}
+        self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
+        self._moved_from: dict[int, float] = {}  # ... and from where
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
@@ -326,22 +333,74 @@ class FleetReferences:
             for j in range(len(self.trackers)):
                 if self._replan_one(j, states[j], t_s):
                     progress[j] = self.trackers[j].update(states[j, :2], t_s)
+            sc = self.replan.scenario
+            self._yield(sc.yield_clearance_m, sc.yield_patience_s, t_s)
         return progress
+
+    def _yield(self, clearance_m: float, patience_s: float, t_s: float) -> None:
+        """Who waits for whom, and where (``waits_for``, ``stop_s``).
+
+        A vehicle parked at its goal cannot back out of the way, and two parked vehicles closer than twice
+        the safety distance close the gap between them (the rows of a dense formation). So vehicle j waits
+        for q while j's goal lies within ``clearance_m`` of the rest of q's path (from q's progress on): j's
+        reference stops a little before the first point of its own path that comes that close to the rest of
+        q's path, and moves on as q drives on. Of two vehicles whose goals each lie on the other's path, the
+        larger id waits; a cycle of waits is cut at its smallest id (who then waits for nobody in it). The
+        result depends only on the progress, so every agent derives the same."""
+        self.waits_for, self.stop_s = {}, {}
+        n = len(self.trackers)
+        if clearance_m <= 0 or n < 2:
+            return
+        for q, tr in enumerate(self.trackers):  # a vehicle that makes no progress is not waited for
+            if q not in self._moved_at or (tr.s or 0.0) >= self._moved_from[q] + 0.05:
+                self._moved_at[q], self._moved_from[q] = t_s, tr.s or 0.0
+        goals = np.array([tr.path.points[-1, :2] for tr in self.trackers])
+        rest = [tr.path.points[tr.path.s >= (tr.s or 0.0) - 1e-9][::4, :2] for tr in self.trackers]
+        gap = [np.hypot(*(rest[q][None] - goals[:, None]).transpose(2, 0, 1)) for q in range(n)]  # (N goals, K_q)
+        blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal lies near the rest of q's path
+        for q in range(n):
+            if len(rest[q]) and t_s - self._moved_at.get(q, t_s) <= patience_s:
+                blocks[:, q] = gap[q].min(axis=1) < clearance_m
+        np.fill_diagonal(blocks, False)
+        ids = np.arange(n)
+        wait = blocks & ~(blocks.T & (ids[:, None] < ids[None]))
+        edges = {j: set(np.flatnonzero(wait[j]).tolist()) for j in range(n) if wait[j].any()}
+        _cut_cycles(edges)
+        back_m = 0.05
+        for j, qs in sorted(edges.items()):
+            if not qs:
+                continue
+            tr = self.trackers[j]
+            s_j = tr.s or 0.0
+            ahead = tr.path.points[tr.path.s >= s_j - 1e-9]
+            near = np.zeros(len(ahead), dtype=bool)
+            for q in qs:
+                passage = rest[q][gap[q][j] < 2 * clearance_m]  # where q passes j's goal
+                near |= np.hypot(*(ahead[:, None, :2] - passage[None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
+            # the stretch before the goal that is near where the others pass it: j stops just before it (where it
+            # drives before is ordinary traffic, which the OCP resolves)
+            clear = np.flatnonzero(~near)
+            first = float(ahead[clear[-1] + 1, 3]) if len(clear) and clear[-1] + 1 < len(ahead) else s_j
+            self.waits_for[j] = tuple(sorted(qs))
+            self.stop_s[j] = max(s_j, first - back_m)
 
     def _replan_one(self, j: int, state: np.ndarray, t_s: float) -> bool:
         sc = self.replan.scenario  # type: ignore[union-attr]
         tr = self.trackers[j]
         goal = tr.path.points[-1, :3]
-        off = math.hypot(state[0] - goal[0], state[1] - goal[1]) > sc.goal_tolerance_m or \
-            abs(math.remainder(state[2] - goal[2], 2 * math.pi)) > sc.goal_tolerance_rad
-        resting = (tr.s or 0.0) >= tr.path.length_m - 0.05 and abs(state[3]) < 0.01
-        if not (off and resting):
-            self._still_since[j] = None
-            return False
-        if self._still_since[j] is None:
-            self._still_since[j] = t_s
-        if sc.replan_after_s <= 0 or t_s - self._still_since[j] < sc.replan_after_s:
-            return False
+        lost = sc.replan_off_path_m > 0 and \
+            math.hypot(*(state[:2] - tr.path.pose_at(tr.s or 0.0)[:2])) > sc.replan_off_path_m
+        if not lost:
+            off = math.hypot(state[0] - goal[0], state[1] - goal[1]) > sc.goal_tolerance_m or \
+                abs(math.remainder(state[2] - goal[2], 2 * math.pi)) > sc.goal_tolerance_rad
+            resting = (tr.s or 0.0) >= tr.path.length_m - 0.05 and abs(state[3]) < 0.01
+            if not (off and resting):
+                self._still_since[j] = None
+                return False
+            if self._still_since[j] is None:
+                self._still_since[j] = t_s
+            if sc.replan_after_s <= 0 or t_s - self._still_since[j] < sc.replan_after_s:
+                return False
         self._still_since[j] = None
         area = tr.path.area_m or sc.area_m
         here = (float(state[0]), float(state[1]), float(state[2]))
@@ -357,6 +416,42 @@ class FleetReferences:
         return True
 
     def trajectory(self, j: int, steps: int, dt_s: float) -> np.ndarray:
-        """Reference (steps, 4) [x, y, yaw, v] of vehicle j from its current progress."""
+        """Reference (steps, 4) [x, y, yaw, v] of vehicle j from its current progress (stopping where it
+        waits for another vehicle, if it does)."""
         tr = self.trackers[j]
-        return tr.path.trajectory(tr.s or 0.0, steps, dt_s)
+        return tr.path.trajectory(tr.s or 0.0, steps, dt_s, self.stop_s.get(j))
+
+
+def _cut_cycles(edges: dict[int, set[int]]) -> None:
+    """Remove waits until none is part of a cycle: while a cycle exists, its smallest vertex stops waiting for the
+    next one on it. Deterministic (the same edges give the same result)."""
+    while True:
+        cycle = _find_cycle(edges)
+        if cycle is None:
+            return
+        k = cycle.index(min(cycle))
+        edges[cycle[k]].discard(cycle[(k + 1) % len(cycle)])
+
+
+def _find_cycle(edges: dict[int, set[int]]) -> list[int] | None:
+    """A cycle of the directed graph (vertices in order), or None; vertices and successors visited in id order."""
+    state: dict[int, int] = {}  # 1: on the stack, 2: done
+    for root in sorted(edges):
+        if state.get(root):
+            continue
+        stack, path = [(root, iter(sorted(edges.get(root, ()))))], [root]
+        state[root] = 1
+        while stack:
+            v, it = stack[-1]
+            w = next(it, None)
+            if w is None:
+                state[v] = 2
+                stack.pop()
+                path.pop()
+            elif state.get(w) == 1:
+                return path[path.index(w):]
+            elif not state.get(w):
+                state[w] = 1
+                stack.append((w, iter(sorted(edges.get(w, ())))))
+                path.append(w)
+    return None

@@ -9,7 +9,8 @@ from common.errors import ConfigError
 def test_defaults_are_the_cpm_lab_values():
     cfg = Config()
     assert cfg.vehicle.length_m == 0.22 and cfg.vehicle.width_m == 0.107 and cfg.vehicle.wheelbase_m == 0.15
-    assert cfg.vehicle.max_speed_mps == 0.8 and cfg.vehicle.max_steering_rad == 0.6
+    # steering: the µCar's tightest turn is 0.557 rad; the controllers plan within 0.5 (docs/plant.md)
+    assert cfg.vehicle.max_speed_mps == 0.8 and cfg.vehicle.max_steering_rad == 0.5
     assert cfg.controller.dt_s == 0.2 and cfg.scenario.turning_radius_m == 0.5
 
 

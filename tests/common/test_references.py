@@ -1,11 +1,15 @@
 """Reference tracking across a fleet, and the re-planned approach of a vehicle resting beside its goal."""
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.config import build_config
-from common.scenario import FleetReferences, Scenario
+from common.families import family_scenario
+from common.scenario import FleetReferences, Scenario, _cut_cycles, _find_cycle
 
 CFG = build_config({}, [])
+REST = build_config({}, ["scenario.replan_off_path_m=0"])  # the resting rule alone (these vehicles appear beside the goal)
 SCENARIO = Scenario(area_m=(4.0, 4.0), starts=((2.0, 1.0, np.pi / 2),), goals=((2.0, 2.6, np.pi / 2),), approach_m=0.4)
 
 
@@ -18,7 +22,7 @@ def _feed(refs: FleetReferences, xy_yaw, seconds: float, t0: float = 0.0, speed:
 
 
 def test_a_vehicle_resting_beside_its_goal_gets_a_new_path_from_where_it_stands():
-    refs = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    refs = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=REST)
     goal = refs.paths[0].points[-1, :3]
     beside = (goal[0] + 0.09, goal[1] + 0.02, goal[2])  # 9 cm to the side: outside the 5 cm tolerance
     t = _feed(refs, beside, CFG.scenario.replan_after_s - 0.4)
@@ -29,16 +33,122 @@ def test_a_vehicle_resting_beside_its_goal_gets_a_new_path_from_where_it_stands(
     assert np.hypot(*(new.points[0, :2] - beside[:2])) < 1e-6  # from where it stands ...
     assert np.hypot(*(new.points[-1, :2] - goal[:2])) < 1e-6  # ... to its goal
     assert new.length_m > 1.0  # forward driving only: a loop
-    again = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    again = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=REST)
     _feed(again, beside, CFG.scenario.replan_after_s + 2.6)
     assert np.array_equal(again.trackers[0].path.points, new.points)  # every agent derives the same
 
 
 def test_no_new_path_at_the_goal_while_moving_or_without_replanning():
-    at_goal = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    at_goal = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=REST)
     _feed(at_goal, tuple(at_goal.paths[0].points[-1, :3]), 10.0)
     assert at_goal.replans == 0
     off = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps)  # the metrics' references: never
     goal = off.paths[0].points[-1, :3]
     _feed(off, (goal[0] + 0.09, goal[1], goal[2]), 10.0)
     assert off.replans == 0
+
+
+# -- waiting for a vehicle whose path passes my goal (the rows of a dense formation) -------------------
+# B's goal is in the row above A's, its path passes 0.22 m beside A's goal: parked there, A would close B's
+# way (with a vehicle parked on B's other side, the gap is narrower than twice the safety distance)
+ROWS = Scenario(area_m=(4.0, 4.0), starts=((1.78, 0.8, np.pi / 2), (2.0, 0.6, np.pi / 2)),
+                goals=((1.78, 3.1, np.pi / 2), (2.0, 3.6, np.pi / 2)), approach_m=0.4)
+
+
+def _rows_refs() -> FleetReferences:
+    return FleetReferences(ROWS.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+
+
+def _drive(refs: FleetReferences, s_a: float, s_b: float, t_s: float) -> None:
+    poses = [p.pose_at(s) for p, s in zip(refs.paths, (s_a, s_b))]
+    refs.update(np.array([[*pose, 0.3, 0.0] for pose in poses]), t_s)
+
+
+def test_a_vehicle_whose_goal_lies_beside_anothers_path_waits_before_it_until_that_one_passed():
+    refs = _rows_refs()
+    clearance = CFG.scenario.yield_clearance_m
+    _drive(refs, 0.0, 0.0, 0.0)
+    assert refs.waits_for == {0: (1,)}  # A waits for B; B's goal is on nobody's way
+    stop = refs.stop_s[0]
+    assert 0.0 < stop < refs.paths[0].length_m - 0.3
+    # where A stops keeps the clearance to where B passes A's goal
+    goal_a = refs.paths[0].points[-1, :2]
+    b_path = refs.paths[1].points[:, :2]
+    passage = b_path[np.hypot(*(b_path - goal_a).T) < 2 * clearance]
+    assert np.hypot(*(passage - refs.paths[0].pose_at(stop)[:2]).T).min() >= clearance - 0.01
+    ref = refs.trajectory(0, 40, 0.2)  # A's reference stops there, at rest
+    assert abs(refs.paths[0].project(ref[-1, :2]) - stop) < 0.02 and ref[-1, 3] < 0.06  # (the profile ends 2 mm short)
+    assert np.all(np.diff([refs.paths[0].project(p) for p in ref[:, :2]]) >= -1e-9)
+    # B drives on; once the rest of its path no longer passes A's goal, A drives to its goal
+    t, s_b = 0.2, 0.0
+    while 0 in refs.waits_for:
+        s_b += 0.1
+        t += 0.2
+        _drive(refs, 0.0, s_b, t)
+        assert s_b < refs.paths[1].length_m
+    assert np.hypot(*(refs.paths[1].pose_at(s_b)[:2] - goal_a)) < 2 * clearance  # it had just passed A's goal
+    assert refs.paths[1].pose_at(s_b)[1] >= goal_a[1] - 0.05
+    ref = refs.trajectory(0, 80, 0.2)
+    assert np.hypot(*(ref[-1, :2] - goal_a)) < 0.005
+
+
+def test_nobody_waits_for_a_vehicle_that_makes_no_progress_nor_on_the_metrics_references():
+    refs = _rows_refs()
+    t = 0.0
+    while t <= CFG.scenario.yield_patience_s + 0.2:
+        _drive(refs, 0.0, 0.0, t)
+        t += 0.2
+    assert refs.waits_for == {}  # B stood still for longer than the patience
+    _drive(refs, 0.0, 0.1, t)
+    assert refs.waits_for == {0: (1,)}  # and it moves again
+    metrics = FleetReferences(ROWS.paths(CFG), CFG.vehicle.max_speed_mps)
+    metrics.update(np.array([[*p.points[0, :3], 0.0, 0.0] for p in metrics.paths]), 0.0)
+    assert metrics.waits_for == {} and metrics.stop_s == {}
+    off = FleetReferences(ROWS.paths(CFG), CFG.vehicle.max_speed_mps,
+                          replan=build_config({}, ["scenario.yield_clearance_m=0"]))
+    _drive(off, 0.0, 0.0, 0.0)
+    assert off.waits_for == {}
+
+
+def test_of_two_vehicles_whose_goals_lie_on_each_others_paths_the_larger_id_waits():
+    # head-on in a lane: each goal is just behind the other's start
+    lane = Scenario(area_m=(4.0, 4.0), starts=((0.8, 2.0, 0.0), (3.2, 2.1, np.pi)),
+                    goals=((3.4, 2.1, 0.0), (0.6, 2.0, np.pi)), approach_m=0.4)
+    refs = FleetReferences(lane.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    refs.update(np.array([[*s, 0.0, 0.0] for s in lane.starts]), 0.0)
+    assert refs.waits_for == {1: (0,)}
+
+
+def test_a_cycle_of_waits_is_cut_at_its_smallest_vertex_and_the_rest_is_kept():
+    edges = {3: {5}, 5: {7, 9}, 7: {3}, 9: set(), 2: {3}}
+    _cut_cycles(edges)
+    assert edges == {3: set(), 5: {7, 9}, 7: {3}, 9: set(), 2: {3}}
+    two = {4: {1}, 1: {4}}
+    _cut_cycles(two)
+    assert two == {4: {1}, 1: set()}
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(min_value=2, max_value=8), st.integers(min_value=0, max_value=10_000))
+def test_the_waits_of_any_scenario_form_no_cycle_and_are_the_same_in_every_agent(n, seed):
+    scenario = family_scenario("random", max(n, 2), seed, CFG)
+    a, b = (FleetReferences(scenario.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG) for _ in range(2))
+    for refs in (a, b):
+        refs.update(np.array([[*s, 0.0, 0.0] for s in scenario.starts]), 0.0)
+    assert a.waits_for == b.waits_for and a.stop_s == b.stop_s
+    assert _find_cycle({j: set(q) for j, q in a.waits_for.items()}) is None
+    for j in a.waits_for:
+        assert j not in a.waits_for[j] and 0.0 <= a.stop_s[j] <= a.paths[j].length_m
+
+
+def test_a_vehicle_far_off_its_path_gets_a_new_path_from_where_it_stands():
+    refs = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    refs.update(np.array([[2.0, 1.0, np.pi / 2, 0.3, 0.0]]), 0.0)
+    off = CFG.scenario.replan_off_path_m
+    refs.update(np.array([[2.0 + off - 0.02, 1.05, np.pi / 2, 0.3, 0.0]]), 0.2)
+    assert refs.replans == 0  # within the limit
+    here = (2.0 + off + 0.02, 1.1, np.pi / 2)
+    refs.update(np.array([[*here, 0.3, 0.0]]), 0.4)
+    assert refs.replans == 1
+    assert np.hypot(*(refs.trackers[0].path.points[0, :2] - here[:2])) < 1e-6
+    assert np.hypot(*(refs.trackers[0].path.points[-1, :2] - np.array([2.0, 2.6]))) < 1e-6

@@ -15,6 +15,7 @@ from common.config import build_config
 from common.errors import ConfigError
 from common.keys import Keys
 from common.scenario import formation
+from deploy.args import EXIT_NOT_REACHED, EXIT_OK
 from deploy.fleet.hosts import load_inventory
 from deploy.inprocess import simulate
 from deploy.logs.reader import read_log
@@ -139,7 +140,8 @@ def test_a_host_whose_link_goes_down_loses_its_vehicles_and_only_those(tmp_path)
         assert leftover_pids(net) == [], "a process was left on a host"
     out = tmp_path / "fleet"
     summary = json.loads((out / "summary.json").read_text())
-    assert proc.returncode in (0, 3), "".join(lines[-20:])  # 3: the formation was not reached (two vehicles stopped)
+    # the run ends normally: reached, or not (two vehicles stopped where their agreed plans ended)
+    assert proc.returncode in (EXIT_OK, EXIT_NOT_REACHED), "".join(lines[-20:])
     lost = summary["hosts_lost"]
     assert [h["host"] for h in lost] == ["h2"] and lost[0]["agents"] == ["2", "3"], summary["hosts_lost"]
     assert sorted(summary["agents_lost"]) == ["2", "3"]

@@ -111,14 +111,15 @@ def test_a_delay_longer_than_the_deadline_is_a_deadline_miss_on_the_simulated_ti
 
 
 @pytest.mark.parametrize("controller, seed, path_deviation_m, min_distance_m, steps", [
-    ("scdmpc", 1, 0.36640390238570436, 0.26796790389652475, 40),
     ("cmpc", 2, 0.26916433807729334, 0.26769925254879534, 36),
 ])
 def test_the_ideal_plant_reproduces_the_runs_made_before_the_cpm_plant_existed(controller, seed, path_deviation_m,
                                                                                min_distance_m, steps):
     """`lab.plant = ideal` is the plant the paper's reproduction ran on: the figures are those of commit fd0b10f
-    (before `lab_sim/cpm.py`), to the rounding of the machine."""
-    cfg = build_config({}, ["lab.plant=ideal"])
+    (before `lab_sim/cpm.py`), to the rounding of the machine, with that code's steering limit of 0.6 rad. (The
+    committed variant's row, seed 1, was dropped when its liveness measures for dense fleets changed its decisions:
+    docs/controller.md item 6.)"""
+    cfg = build_config({}, ["lab.plant=ideal", "vehicle.max_steering_rad=0.6"])
     summary = simulate(formation(4, seed, cfg), cfg, controller).summary
     assert summary["steps"] == steps
     assert summary["path_deviation_m"] == pytest.approx(path_deviation_m, rel=1e-9)
@@ -142,7 +143,7 @@ def test_a_vehicle_a_few_centimetres_off_its_plan_in_a_full_lock_turn_keeps_it()
     collision steps, 0.118 m, docs/plant.md)."""
     from common.families import family_scenario
 
-    cfg = build_config({}, ["sim.duration_s=30"])
+    cfg = build_config({}, ["sim.duration_s=30", "vehicle.max_steering_rad=0.6"])  # plans the µCar cannot follow
     s = simulate(family_scenario("swap", 8, 4, cfg), cfg, "scdmpc").summary
     assert s["max_tracking_error_m"] > 0.03, "the case has the large deviation it is about"
     assert s["reached_formation"] and s["collisions"] == 0
