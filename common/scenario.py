@@ -310,7 +310,9 @@ class FleetReferences:
     its path but outside the goal tolerance for ``scenario.replan_after_s`` gets a new reference path
     from where it stands to its goal (the shortest Dubins path, with the final approach, that stays
     inside the area): resting beside the goal is a local minimum of the tracking cost that forward driving cannot
-    leave otherwise. The new path depends only on the states seen, so every agent derives the same.
+    leave otherwise; so does a vehicle farther than ``scenario.replan_off_path_m`` from its path at its
+    progress. A vehicle whose goal is a side of a gap that another has yet to pass waits for it (:meth:`_yield`).
+    All of it depends only on the states seen, so every agent derives the same.
     """
 
     def __init__(self, paths: list[ReferencePath], max_speed_mps: float, replan: Config | None = None):
@@ -341,12 +343,14 @@ class FleetReferences:
         """Who waits for whom, and where (``waits_for``, ``stop_s``).
 
         A vehicle parked at its goal cannot back out of the way, and two parked vehicles closer than twice
-        the safety distance close the gap between them (the rows of a dense formation). So vehicle j waits
-        for q while j's goal lies within ``clearance_m`` of the rest of q's path (from q's progress on): j's
-        reference stops a little before the first point of its own path that comes that close to the rest of
-        q's path, and moves on as q drives on. Of two vehicles whose goals each lie on the other's path, the
-        larger id waits; a cycle of waits is cut at its smallest id (who then waits for nobody in it). The
-        result depends only on the progress, so every agent derives the same."""
+        ``clearance_m`` close the gap between them (the rows of a dense formation). So vehicle j waits for q
+        while the rest of q's path (from q's progress on) passes through such a gap beside j's goal (within
+        ``clearance_m`` of j's goal and of another one): j's reference stops 5 cm before the stretch of its
+        path up to its goal that comes that close to the rest of q's path, and moves on as q drives on. (One parked
+        vehicle on q's way does not stop q: the OCP plans around it.) Of two vehicles that would wait for each
+        other the larger id waits; a cycle of waits is cut at its smallest id (who then waits for nobody in it);
+        nobody waits for a vehicle whose progress did not grow by 5 cm for ``patience_s`` (it is stuck
+        elsewhere). The result depends only on the progress, so every agent derives the same."""
         self.waits_for, self.stop_s = {}, {}
         n = len(self.trackers)
         if clearance_m <= 0 or n < 2:
@@ -356,12 +360,13 @@ class FleetReferences:
                 self._moved_at[q], self._moved_from[q] = t_s, tr.s or 0.0
         goals = np.array([tr.path.points[-1, :2] for tr in self.trackers])
         rest = [tr.path.points[tr.path.s >= (tr.s or 0.0) - 1e-9][::4, :2] for tr in self.trackers]
-        gap = [np.hypot(*(rest[q][None] - goals[:, None]).transpose(2, 0, 1)) for q in range(n)]  # (N goals, K_q)
-        blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal lies near the rest of q's path
+        blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal is a side of a gap that q has yet to pass
         for q in range(n):
+            near = np.hypot(*(rest[q][None] - goals[:, None]).transpose(2, 0, 1)) < clearance_m
+            near[q] = False
+            near &= near.sum(axis=0) >= 2  # the points of q's path within the clearance of a goal and of another
             if len(rest[q]) and t_s - self._moved_at.get(q, t_s) <= patience_s:
-                blocks[:, q] = gap[q].min(axis=1) < clearance_m
-        np.fill_diagonal(blocks, False)
+                blocks[:, q] = near.any(axis=1)
         ids = np.arange(n)
         wait = blocks & ~(blocks.T & (ids[:, None] < ids[None]))
         edges = {j: set(np.flatnonzero(wait[j]).tolist()) for j in range(n) if wait[j].any()}
@@ -375,10 +380,10 @@ class FleetReferences:
             ahead = tr.path.points[tr.path.s >= s_j - 1e-9]
             near = np.zeros(len(ahead), dtype=bool)
             for q in qs:
-                passage = rest[q][gap[q][j] < 2 * clearance_m]  # where q passes j's goal
-                near |= np.hypot(*(ahead[:, None, :2] - passage[None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
-            # the stretch before the goal that is near where the others pass it: j stops just before it (where it
-            # drives before is ordinary traffic, which the OCP resolves)
+                near |= np.hypot(*(ahead[:, None, :2] - rest[q][None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
+            # the stretch up to the goal that is near the rest of the others' paths: j stops just before it, so that
+            # where it waits does not narrow their way (where it drives before is ordinary traffic, which the OCP
+            # resolves)
             clear = np.flatnonzero(~near)
             first = float(ahead[clear[-1] + 1, 3]) if len(clear) and clear[-1] + 1 < len(ahead) else s_j
             self.waits_for[j] = tuple(sorted(qs))

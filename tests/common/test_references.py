@@ -48,11 +48,11 @@ def test_no_new_path_at_the_goal_while_moving_or_without_replanning():
     assert off.replans == 0
 
 
-# -- waiting for a vehicle whose path passes my goal (the rows of a dense formation) -------------------
-# B's goal is in the row above A's, its path passes 0.22 m beside A's goal: parked there, A would close B's
-# way (with a vehicle parked on B's other side, the gap is narrower than twice the safety distance)
-ROWS = Scenario(area_m=(4.0, 4.0), starts=((1.78, 0.8, np.pi / 2), (2.0, 0.6, np.pi / 2)),
-                goals=((1.78, 3.1, np.pi / 2), (2.0, 3.6, np.pi / 2)), approach_m=0.4)
+# -- waiting for a vehicle that must pass between my goal and another (the rows of a dense formation) -------
+# B's goal is in the row above; its path passes between the goals of A and C, 0.22 m from each: parked there,
+# A and C would close B's way (the gap is narrower than twice the safety distance)
+ROWS = Scenario(area_m=(4.0, 4.0), starts=((1.0, 0.8, np.pi / 2), (2.0, 0.6, np.pi / 2), (3.0, 0.8, np.pi / 2)),
+                goals=((1.78, 3.1, np.pi / 2), (2.0, 3.6, np.pi / 2), (2.22, 3.1, np.pi / 2)), approach_m=0.4)
 
 
 def _rows_refs() -> FleetReferences:
@@ -60,7 +60,7 @@ def _rows_refs() -> FleetReferences:
 
 
 def _drive(refs: FleetReferences, s_a: float, s_b: float, t_s: float) -> None:
-    poses = [p.pose_at(s) for p, s in zip(refs.paths, (s_a, s_b))]
+    poses = [p.pose_at(s) for p, s in zip(refs.paths, (s_a, s_b, s_a))]
     refs.update(np.array([[*pose, 0.3, 0.0] for pose in poses]), t_s)
 
 
@@ -68,18 +68,16 @@ def test_a_vehicle_whose_goal_lies_beside_anothers_path_waits_before_it_until_th
     refs = _rows_refs()
     clearance = CFG.scenario.yield_clearance_m
     _drive(refs, 0.0, 0.0, 0.0)
-    assert refs.waits_for == {0: (1,)}  # A waits for B; B's goal is on nobody's way
+    assert refs.waits_for == {0: (1,), 2: (1,)}  # A and C wait for B; B's goal is on nobody's way
     stop = refs.stop_s[0]
     assert 0.0 < stop < refs.paths[0].length_m - 0.3
-    # where A stops keeps the clearance to where B passes A's goal
+    # where A stops keeps the clearance to B's way
     goal_a = refs.paths[0].points[-1, :2]
-    b_path = refs.paths[1].points[:, :2]
-    passage = b_path[np.hypot(*(b_path - goal_a).T) < 2 * clearance]
-    assert np.hypot(*(passage - refs.paths[0].pose_at(stop)[:2]).T).min() >= clearance - 0.01
+    assert refs.paths[1].distance_to(refs.paths[0].pose_at(stop)[:2]) >= clearance - 0.01
     ref = refs.trajectory(0, 40, 0.2)  # A's reference stops there, at rest
     assert abs(refs.paths[0].project(ref[-1, :2]) - stop) < 0.02 and ref[-1, 3] < 0.06  # (the profile ends 2 mm short)
     assert np.all(np.diff([refs.paths[0].project(p) for p in ref[:, :2]]) >= -1e-9)
-    # B drives on; once the rest of its path no longer passes A's goal, A drives to its goal
+    # B drives on; once the rest of its path no longer passes between A's and C's goals, A drives to its goal
     t, s_b = 0.2, 0.0
     while 0 in refs.waits_for:
         s_b += 0.1
@@ -89,7 +87,7 @@ def test_a_vehicle_whose_goal_lies_beside_anothers_path_waits_before_it_until_th
     assert np.hypot(*(refs.paths[1].pose_at(s_b)[:2] - goal_a)) < 2 * clearance  # it had just passed A's goal
     assert refs.paths[1].pose_at(s_b)[1] >= goal_a[1] - 0.05
     ref = refs.trajectory(0, 80, 0.2)
-    assert np.hypot(*(ref[-1, :2] - goal_a)) < 0.005
+    assert np.hypot(*(ref[-1, :2] - goal_a)) < 0.01  # (the speed profile ends a few mm short)
 
 
 def test_nobody_waits_for_a_vehicle_that_makes_no_progress_nor_on_the_metrics_references():
@@ -100,7 +98,7 @@ def test_nobody_waits_for_a_vehicle_that_makes_no_progress_nor_on_the_metrics_re
         t += 0.2
     assert refs.waits_for == {}  # B stood still for longer than the patience
     _drive(refs, 0.0, 0.1, t)
-    assert refs.waits_for == {0: (1,)}  # and it moves again
+    assert refs.waits_for == {0: (1,), 2: (1,)}  # and it moves again
     metrics = FleetReferences(ROWS.paths(CFG), CFG.vehicle.max_speed_mps)
     metrics.update(np.array([[*p.points[0, :3], 0.0, 0.0] for p in metrics.paths]), 0.0)
     assert metrics.waits_for == {} and metrics.stop_s == {}
@@ -110,13 +108,18 @@ def test_nobody_waits_for_a_vehicle_that_makes_no_progress_nor_on_the_metrics_re
     assert off.waits_for == {}
 
 
-def test_of_two_vehicles_whose_goals_lie_on_each_others_paths_the_larger_id_waits():
-    # head-on in a lane: each goal is just behind the other's start
+def test_nobody_waits_where_one_parked_vehicle_is_on_the_way():
+    """Head-on in a lane, each goal just behind the other's start: a single parked vehicle does not close a way
+    (the OCP plans around it), so nobody waits; without C's goal, A does not wait for B either."""
     lane = Scenario(area_m=(4.0, 4.0), starts=((0.8, 2.0, 0.0), (3.2, 2.1, np.pi)),
                     goals=((3.4, 2.1, 0.0), (0.6, 2.0, np.pi)), approach_m=0.4)
     refs = FleetReferences(lane.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
     refs.update(np.array([[*s, 0.0, 0.0] for s in lane.starts]), 0.0)
-    assert refs.waits_for == {1: (0,)}
+    assert refs.waits_for == {}
+    two = Scenario(area_m=(4.0, 4.0), starts=ROWS.starts[:2], goals=ROWS.goals[:2], approach_m=0.4)
+    refs = FleetReferences(two.paths(CFG), CFG.vehicle.max_speed_mps, replan=CFG)
+    refs.update(np.array([[*s, 0.0, 0.0] for s in two.starts]), 0.0)
+    assert refs.waits_for == {}
 
 
 def test_a_cycle_of_waits_is_cut_at_its_smallest_vertex_and_the_rest_is_kept():
