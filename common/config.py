@@ -150,9 +150,10 @@ class ScenarioConfig:
     replan_off_path_m: float = _f(0.3, "m", "a vehicle farther than this from its reference path (where its progress is) "
                                   "gets a new reference path from where it stands, e.g. one that cut across a loop of its "
                                   "path (committed variant; 0: never)", lo=0.0, hi=10.0)
-    yield_clearance_m: float = _f(0.27, "m", "committed variant: a vehicle whose goal lies closer than this to the rest of "
-                                  "another vehicle's path waits before that path until the other has passed (a parked "
-                                  "vehicle cannot back out of the way; 0: never wait)", lo=0.0, hi=2.0)
+    yield_clearance_m: float = _f(0.27, "m", "committed variant: where the rest of a vehicle's path passes closer than this "
+                                  "to two goals (a gap that two parked vehicles close), their vehicles wait clear of its "
+                                  "path until it has passed (a parked vehicle cannot back out of the way; 0: never wait)",
+                                  lo=0.0, hi=2.0)
     yield_patience_s: float = _f(5.0, "s", "... unless the other has not progressed 5 cm along its path for this long "
                                  "(a vehicle stuck elsewhere is not waited for)", lo=0.0, hi=3600.0)
     deadlock_window_s: float = _f(5.0, "s", "a vehicle off its goal that has not moved for this long is in a deadlock",

@@ -43,8 +43,10 @@ class ReferencePath:
         # continuous yaw along the path, so interpolation never crosses a 2 pi jump
         self.yaw = np.unwrap(self.points[:, 2])
 
-    def speed_at(self, s: np.ndarray | float) -> np.ndarray:
-        rest = np.clip(self.length_m - np.asarray(s, dtype=float), 0.0, None)
+    def speed_at(self, s: np.ndarray | float, stop_s: float | None = None) -> np.ndarray:
+        """Reference speed at arc length s, braking to stop at the goal (or at ``stop_s``)."""
+        end = self.length_m if stop_s is None else stop_s
+        rest = np.clip(end - np.asarray(s, dtype=float), 0.0, None)
         return np.minimum(self.speed_mps, np.sqrt(2 * self.decel_mps2 * rest))
 
     def pose_at(self, s: np.ndarray | float) -> np.ndarray:
@@ -87,7 +89,7 @@ class ReferencePath:
             s_k[k] = s
         out = np.empty((steps, 4))
         out[:, :3] = self.pose_at(s_k)
-        out[:, 3] = np.minimum(self.speed_mps, np.sqrt(2 * self.decel_mps2 * np.clip(length - s_k, 0.0, None)))
+        out[:, 3] = self.speed_at(s_k, length)
         return out
 
 
@@ -322,7 +324,8 @@ class FleetReferences:
         self.replan = replan
         self._still_since: list[float | None] = [None] * len(paths)
         self.replans = 0
-        # vehicle -> the vehicles it waits for (their paths pass its goal), and where its reference stops meanwhile
+        # vehicle -> the vehicles it waits for (they must pass through a gap beside its goal), and where its
+        # reference stops meanwhile (:meth:`_yield`)
         self.waits_for: dict[int, tuple[int, ...]] = {}
         self.stop_s: dict[int, float] = {}
         self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
