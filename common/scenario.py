@@ -392,23 +392,29 @@ class FleetReferences:
             self.waits_for[j] = tuple(sorted(qs))
             self.stop_s[j] = max(s_j, first - back_m)
 
+    def _rested_beside_goal(self, j: int, state: np.ndarray, t_s: float) -> bool:
+        """Vehicle j has stood at the end of its path, outside the goal tolerance, for ``scenario.replan_after_s``."""
+        sc = self.replan.scenario  # type: ignore[union-attr]
+        tr = self.trackers[j]
+        goal = tr.path.points[-1, :3]
+        off = math.hypot(state[0] - goal[0], state[1] - goal[1]) > sc.goal_tolerance_m or \
+            abs(math.remainder(state[2] - goal[2], 2 * math.pi)) > sc.goal_tolerance_rad
+        resting = (tr.s or 0.0) >= tr.path.length_m - 0.05 and abs(state[3]) < 0.01
+        if not (off and resting):
+            self._still_since[j] = None
+            return False
+        if self._still_since[j] is None:
+            self._still_since[j] = t_s
+        return sc.replan_after_s > 0 and t_s - self._still_since[j] >= sc.replan_after_s
+
     def _replan_one(self, j: int, state: np.ndarray, t_s: float) -> bool:
         sc = self.replan.scenario  # type: ignore[union-attr]
         tr = self.trackers[j]
         goal = tr.path.points[-1, :3]
         lost = sc.replan_off_path_m > 0 and \
             math.hypot(*(state[:2] - tr.path.pose_at(tr.s or 0.0)[:2])) > sc.replan_off_path_m
-        if not lost:
-            off = math.hypot(state[0] - goal[0], state[1] - goal[1]) > sc.goal_tolerance_m or \
-                abs(math.remainder(state[2] - goal[2], 2 * math.pi)) > sc.goal_tolerance_rad
-            resting = (tr.s or 0.0) >= tr.path.length_m - 0.05 and abs(state[3]) < 0.01
-            if not (off and resting):
-                self._still_since[j] = None
-                return False
-            if self._still_since[j] is None:
-                self._still_since[j] = t_s
-            if sc.replan_after_s <= 0 or t_s - self._still_since[j] < sc.replan_after_s:
-                return False
+        if not lost and not self._rested_beside_goal(j, state, t_s):
+            return False
         self._still_since[j] = None
         area = tr.path.area_m or sc.area_m
         here = (float(state[0]), float(state[1]), float(state[2]))
