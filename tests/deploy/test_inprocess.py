@@ -137,14 +137,19 @@ def test_the_summary_says_how_far_the_vehicles_were_from_their_commands():
 
 @pytest.mark.slow
 def test_a_vehicle_a_few_centimetres_off_its_plan_in_a_full_lock_turn_keeps_it():
-    """The µCar turns right less tightly than the controllers' model: in this swap of 8 a vehicle is more than 3 cm
+    """The µCar turns right less tightly than the controllers' model: in a swap of 8 a vehicle gets more than 3 cm
     off its plan at full lock. Within `controller.plan_tolerance_m` it keeps its plan in everyone's constraints and
     re-plans from where it is (voided at 3 cm, it braked off the agreed plan and its follower ran into it: 4
-    collision steps, 0.118 m, docs/plant.md)."""
+    collision steps, 0.118 m, docs/plant.md). How far a vehicle gets off depends on the closed loop's numerics
+    (seed 4 had more than 3 cm in an earlier install, 2.1 cm with the packages of 2026-12-18), so the case is the first
+    of a few seeds that has the deviation."""
     from common.families import family_scenario
 
     cfg = build_config({}, ["sim.duration_s=30", "vehicle.max_steering_rad=0.6"])  # plans the µCar cannot follow
-    s = simulate(family_scenario("swap", 8, 4, cfg), cfg, "scdmpc").summary
-    assert s["max_tracking_error_m"] > 0.03, "the case has the large deviation it is about"
+    for seed in (4, 11, 9, 5):
+        s = simulate(family_scenario("swap", 8, seed, cfg), cfg, "scdmpc").summary
+        if s["max_tracking_error_m"] > 0.03:
+            break
+    assert s["max_tracking_error_m"] > 0.03, "a case with the large deviation it is about"
     assert s["reached_formation"] and s["collisions"] == 0
     assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
