@@ -67,7 +67,7 @@ from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.ocp import FAR_AWAY_M
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
-from common.geometry import min_distance_between_samples
+from common.geometry import min_distances_between_samples
 from common.messages import PHASE_CLUSTER, PHASE_COMMIT, AgentMetrics, PlanMessage, VehicleStates
 from common.model import SPEED, STEER
 from common.scenario import ReferencePath
@@ -114,12 +114,12 @@ def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int
     # sampled distances bound the between-sample ones from above; look closer only at near pairs
     sampled = np.hypot(*(xy[:, None] - xy[None]).transpose(3, 0, 1, 2)).min(axis=2)
     step_m = float(np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).max()) if xy.shape[1] > 1 else 0.0
-    for a in range(len(ids)):
-        for b in range(a + 1, len(ids)):
-            if sampled[a, b] < threshold_m + step_m and \
-                    min_distance_between_samples(xy[a], xy[b]) < threshold_m:
-                adj[ids[a]].append(ids[b])
-                adj[ids[b]].append(ids[a])
+    near_a, near_b = np.nonzero(np.triu(sampled < threshold_m + step_m, k=1))  # in (a, b) order
+    if len(near_a):
+        close = min_distances_between_samples(xy[near_a], xy[near_b]) < threshold_m
+        for a, b in zip(near_a[close].tolist(), near_b[close].tolist()):
+            adj[ids[a]].append(ids[b])
+            adj[ids[b]].append(ids[a])
     return {j: tuple(v) for j, v in adj.items()}
 
 
@@ -447,28 +447,35 @@ class CommittedAgent(SingleVehicleAgent):
             return any(q in s.conflicts.get(j, ()) for j in members)
 
         # the nearest constraining plans are the OCP's hard obstacles; the check covers all of them
-        near = sorted((min(min_distance_between_samples(mine[a, :len(p), :2], p[:, :2])
-                           for a, j in enumerate(members) if j != q), e)
-                      for e, (q, p) in enumerate(others) if relevant(q))[:cc.committed_slots]
+        def nearest(q: int, p: np.ndarray) -> float:  # how close plan p of vehicle q comes to another member's plan
+            rows = [a for a, j in enumerate(members) if j != q]
+            k = min(len(p), mine.shape[1])
+            return float(min_distances_between_samples(mine[rows, :k, :2], np.repeat(p[None, :k, :2], len(rows), 0)).min())
+
+        near = sorted((nearest(q, p), e) for e, (q, p) in enumerate(others) if relevant(q))[:cc.committed_slots]
         slots = [others[e] for _, e in near]
         hard = np.full((len(slots), self.n_p, 2), FAR_AWAY_M)  # a plan cut to a window: far away after it
         for o, (_, p) in enumerate(slots):
             hard[o, :len(p) - 1] = p[1:, :2]
 
         # each pair's margin: the full safety margin, or what the committed plans leave of it (so that the
-        # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible)
-        def margin(a: np.ndarray, b: np.ndarray) -> float:  # over the samples the OCP constrains (2 on)
-            k = min(len(a), len(b))
+        # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible), over the
+        # samples the OCP constrains (2 on); a: (P, T+1, >=2), b: (P, k, >=2)
+        def margins(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            k = min(a.shape[1], b.shape[1])
             if k <= 2:
-                return 0.0
-            gap = np.hypot(*(a[2:k, :2] - b[2:k, :2]).T).min() - cc.safety_distance_m - SAFETY_SLACK_M
-            return float(np.clip(gap, 0.0, cc.safety_margin_m))
+                return np.zeros(len(a))
+            gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
+            return np.clip(gap - cc.safety_distance_m - SAFETY_SLACK_M, 0.0, cc.safety_margin_m)
 
         ocp = self.solvers.get(len(members), len(hard), tube=True)
-        pair_margins = np.array([margin(mine[a], mine[b]) for a, b in ocp.pairs])
+        pair_margins = margins(mine[[a for a, _ in ocp.pairs]], mine[[b for _, b in ocp.pairs]]) if ocp.pairs else \
+            np.zeros(0)
         # a vehicle does not avoid its own committed plan: that slot's distance is 0 for it
-        obstacle_margins = np.array([[-cc.safety_distance_m if q == j else margin(mine[a], p) for q, p in slots]
-                                     for a, j in enumerate(members)])
+        obstacle_margins = np.zeros((len(members), len(slots)))
+        for o, (q, p) in enumerate(slots):
+            obstacle_margins[:, o] = margins(mine, np.repeat(p[None], len(members), 0))
+            obstacle_margins[[a for a, j in enumerate(members) if j == q], o] = -cc.safety_distance_m
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         res = ocp.solve(s.states[members], refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
@@ -499,9 +506,8 @@ class CommittedAgent(SingleVehicleAgent):
     def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray,
                 others: list[tuple[int, np.ndarray]]) -> bool:
         """The feasibility check: every member's plan starts with its committed plan's first period, ends
-        at rest, keeps within its tube, and keeps the safety distance (or, to a vehicle already closer,
-        does not come closer) to every other member's new plan and to every plan of :meth:`_constraints`
-        (over its length)."""
+        at rest, keeps within its tube, and keeps the safety distance to every other member's new plan and to
+        every plan of :meth:`_constraints` (over its length)."""
         cc = self.cfg.controller
         if not np.all(np.isfinite(plans)) or np.abs(plans[:, -1, SPEED]).max() > 1e-9:
             return False
@@ -510,21 +516,31 @@ class CommittedAgent(SingleVehicleAgent):
         if np.hypot(*(plans[:, 1:, :2] - mine[:, 1:, :2]).transpose(2, 0, 1)).max() > cc.committed_tube_m + TUBE_SLACK_M:
             return False
 
-        def keeps(new_a: np.ndarray, other: np.ndarray) -> bool:
-            # the first period is the committed plan's (checked when it was committed): from sample 2 on, and
-            # between the samples from 1 on; a plan cut to a window: over the window only
-            k = min(len(new_a), len(other))
-            if k <= 2:
-                return True
-            a, b = new_a[:k, :2], other[:k, :2]
-            sampled = np.hypot(*(a[2:] - b[2:]).T).min()
-            between = min_distance_between_samples(a[1:], b[1:])
-            return sampled >= cc.safety_distance_m - SAFETY_SLACK_M and between >= cc.safety_distance_m - BETWEEN_SLACK_M
-
+        # the first period is the committed plan's (checked when it was committed): from sample 2 on, and between
+        # the samples from 1 on; a plan cut to a window: over the window only. The members' new plans have one
+        # length: their pairs are checked at once
         m = len(members)
-        if not all(keeps(plans[a], plans[b]) for a in range(m) for b in range(a + 1, m)):
+        pairs = [(a, b) for a in range(m) for b in range(a + 1, m)]
+        if pairs and not self._keep_apart(plans[[a for a, _ in pairs]], plans[[b for _, b in pairs]]):
             return False
-        return all(keeps(plans[a], p) for a, j in enumerate(members) for q, p in others if q != j)
+        by_length: dict[int, list[tuple[int, np.ndarray]]] = {}  # the outside plans, by their length (<= the members')
+        for a, j in enumerate(members):
+            for q, p in others:
+                if q != j:
+                    by_length.setdefault(min(len(p), plans.shape[1]), []).append((a, p))
+        return all(self._keep_apart(plans[[a for a, _ in group], :k], np.array([p[:k] for _, p in group]))
+                   for k, group in by_length.items())
+
+    def _keep_apart(self, new: np.ndarray, other: np.ndarray) -> bool:
+        """Plans new (P, k, >=2) keep the safety distance to plans other (P, k, >=2) of the same length k, at the
+        samples from 2 on (less ``SAFETY_SLACK_M``) and between them from 1 on (less ``BETWEEN_SLACK_M``)."""
+        d_safe = self.cfg.controller.safety_distance_m
+        if new.shape[1] <= 2:
+            return True
+        a, b = new[:, :, :2], other[:, :, :2]
+        sampled = np.hypot(*(a[:, 2:] - b[:, 2:]).transpose(2, 0, 1)).min()
+        return bool(sampled >= d_safe - SAFETY_SLACK_M
+                    and min_distances_between_samples(a[:, 1:], b[:, 1:]).min() >= d_safe - BETWEEN_SLACK_M)
 
     def _hold(self, status: str, deadline_missed: bool = False) -> list[PlanMessage]:
         """Keep my committed plan (brake if it is void); a leader tells its members to keep theirs."""

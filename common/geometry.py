@@ -61,9 +61,14 @@ def min_distance_between_samples(a: np.ndarray, b: np.ndarray) -> float:
     Catches the corner cutting that sample-wise checks miss: two vehicles crossing at 1 m/s
     relative speed can be 0.25 m apart at two samples 0.2 s apart and 0.23 m apart in between.
     """
-    r0 = a[:-1] - b[:-1]
-    dr = (a[1:] - b[1:]) - r0
-    denom = (dr * dr).sum(axis=1)
-    t = np.where(denom > 1e-15, np.clip(-(r0 * dr).sum(axis=1) / np.where(denom > 1e-15, denom, 1.0), 0.0, 1.0), 0.0)
-    closest = r0 + t[:, None] * dr
-    return float(np.sqrt((closest * closest).sum(axis=1)).min())
+    return float(min_distances_between_samples(np.asarray(a)[None], np.asarray(b)[None])[0])
+
+
+def min_distances_between_samples(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`min_distance_between_samples` of P pairs at once: a, b (P, T, 2) -> (P,)."""
+    r0 = a[:, :-1] - b[:, :-1]
+    dr = (a[:, 1:] - b[:, 1:]) - r0
+    denom = (dr * dr).sum(axis=2)
+    t = np.where(denom > 1e-15, np.clip(-(r0 * dr).sum(axis=2) / np.where(denom > 1e-15, denom, 1.0), 0.0, 1.0), 0.0)
+    closest = r0 + t[..., None] * dr
+    return np.sqrt((closest * closest).sum(axis=2)).min(axis=1)

@@ -92,18 +92,35 @@ class VehicleModel:
                                  substeps)[0]
 
     def rollout_many(self, z0: np.ndarray, inputs: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
-        """States (M, K+1, 5) of M vehicles from z0 (M, 5) under inputs (M, K, 2), vectorized over M."""
+        """States (M, K+1, 5) of M vehicles from z0 (M, 5) under inputs (M, K, 2), vectorized over M and K.
+
+        The classical RK4 steps of :meth:`rk4_pose`, to the last bit, without a loop over the horizon: with
+        the input held, the yaw rate is the same at every stage, so each step's yaw increment depends on
+        the input alone and the yaws are a running sum; given them, every stage of every step is known, and
+        the positions are running sums too (``np.add.accumulate`` adds in the loop's order)."""
+        z0 = np.asarray(z0, dtype=float)
+        inputs = np.asarray(inputs, dtype=float)
         m, k_steps = inputs.shape[:2]
+        p = self.params
+        h = dt_s / substeps
+        u = np.repeat(inputs, substeps, axis=1) if substeps > 1 else inputs  # (M, K s, 2): one row per RK4 step
+        speed, steer = u[..., 0], u[..., 1]
+        beta = np.arctan(p.rear_axle_to_cg_m / p.wheelbase_m * np.tan(steer))
+        rate = speed * np.cos(beta) * np.tan(steer) / p.wheelbase_m  # the yaw rate of every stage (pose_rhs)
+        yaw = np.add.accumulate(np.concatenate([z0[:, 2:3], h / 6 * (rate + 2 * rate + 2 * rate + rate)], axis=1), axis=1)
+        start = yaw[:, :-1]
+        half, full = start + h / 2 * rate, start + h * rate  # the yaw of stages 2 and 3, and of stage 4
+        steps = []
+        for trig in (np.cos, np.sin):
+            k1, k2, k4 = speed * trig(start + beta), speed * trig(half + beta), speed * trig(full + beta)
+            steps.append(h / 6 * (k1 + 2 * k2 + 2 * k2 + k4))
+        pick = slice(substeps, None, substeps)  # the period boundaries
         out = np.empty((m, k_steps + 1, STATE_DIM))
         out[:, 0] = z0
-        pose = np.array(z0[:, :3].T, dtype=float)  # (3, M)
-        h = dt_s / substeps
-        for k in range(k_steps):
-            u = inputs[:, k].T  # (2, M)
-            for _ in range(substeps):
-                pose = self.rk4_pose(pose, u, h)
-            out[:, k + 1, :3] = pose.T
-            out[:, k + 1, 3:] = inputs[:, k]
+        out[:, 1:, 0] = np.add.accumulate(np.concatenate([z0[:, 0:1], steps[0]], axis=1), axis=1)[:, pick]
+        out[:, 1:, 1] = np.add.accumulate(np.concatenate([z0[:, 1:2], steps[1]], axis=1), axis=1)[:, pick]
+        out[:, 1:, 2] = yaw[:, pick]
+        out[:, 1:, 3:] = inputs
         return out
 
     def emergency_braking(self, z0: np.ndarray, decel_mps2: float, dt_s: float, substeps: int, periods: int) -> np.ndarray:

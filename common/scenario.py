@@ -55,6 +55,11 @@ class ReferencePath:
         return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1]),
                          np.interp(s, self.s, self.yaw)], axis=-1)
 
+    def xy_at(self, s: float) -> tuple[float, float]:
+        """The position [m] at arc length s (clipped to [0, L]): :meth:`pose_at`'s x and y, for one s."""
+        s = min(max(float(s), 0.0), self.length_m)
+        return float(np.interp(s, self.s, self.points[:, 0])), float(np.interp(s, self.s, self.points[:, 1]))
+
     def project(self, xy: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
         """Arc length of the path point nearest to xy among points with s in [s_lo, s_hi]."""
         i0 = int(np.searchsorted(self.s, s_lo, side="left"))
@@ -330,6 +335,7 @@ class FleetReferences:
         self.stop_s: dict[int, float] = {}
         self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
         self._moved_from: dict[int, float] = {}  # ... and from where
+        self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_near_goals`)
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
@@ -361,13 +367,12 @@ class FleetReferences:
         for q, tr in enumerate(self.trackers):  # a vehicle that makes no progress is not waited for
             if q not in self._moved_at or (tr.s or 0.0) >= self._moved_from[q] + 0.05:
                 self._moved_at[q], self._moved_from[q] = t_s, tr.s or 0.0
-        goals = np.array([tr.path.points[-1, :2] for tr in self.trackers])
-        rest = [tr.path.points[tr.path.s >= (tr.s or 0.0) - 1e-9][::4, :2] for tr in self.trackers]
+        first = [int(np.searchsorted(tr.path.s, (tr.s or 0.0) - 1e-9, side="left")) for tr in self.trackers]
+        rest = [tr.path.points[i::4, :2] for tr, i in zip(self.trackers, first)]  # every 4th point from the progress on
         blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal is a side of a gap that q has yet to pass
         for q in range(n):
-            near = np.hypot(*(rest[q][None] - goals[:, None]).transpose(2, 0, 1)) < clearance_m
-            near[q] = False
-            near &= near.sum(axis=0) >= 2  # the points of q's path within the clearance of a goal and of another
+            near = self._near_goals(q, clearance_m)[:, first[q]::4]
+            near = near[:, near.sum(axis=0) >= 2]  # the points of q's path within the clearance of a goal and of another
             if len(rest[q]) and t_s - self._moved_at.get(q, t_s) <= patience_s:
                 blocks[:, q] = near.any(axis=1)
         ids = np.arange(n)
@@ -392,6 +397,18 @@ class FleetReferences:
             self.waits_for[j] = tuple(sorted(qs))
             self.stop_s[j] = max(s_j, first - back_m)
 
+    def _near_goals(self, q: int, clearance_m: float) -> np.ndarray:
+        """(N, K) bool: which of vehicle q's path points lie within ``clearance_m`` of each goal (never of q's own),
+        kept until q's path changes."""
+        path = self.trackers[q].path
+        cached = self._near_cache.get(q)
+        if cached is None or cached[0] is not path:
+            goals = np.array([tr.path.points[-1, :2] for tr in self.trackers])
+            near = np.hypot(*(path.points[None, :, :2] - goals[:, None]).transpose(2, 0, 1)) < clearance_m
+            near[q] = False
+            cached = self._near_cache[q] = (path, near)
+        return cached[1]
+
     def _rested_beside_goal(self, j: int, state: np.ndarray, t_s: float) -> bool:
         """Vehicle j has stood at the end of its path, outside the goal tolerance, for ``scenario.replan_after_s``."""
         sc = self.replan.scenario  # type: ignore[union-attr]
@@ -412,7 +429,7 @@ class FleetReferences:
         tr = self.trackers[j]
         goal = tr.path.points[-1, :3]
         lost = sc.replan_off_path_m > 0 and \
-            math.hypot(*(state[:2] - tr.path.pose_at(tr.s or 0.0)[:2])) > sc.replan_off_path_m
+            math.hypot(*(state[:2] - tr.path.xy_at(tr.s or 0.0))) > sc.replan_off_path_m
         if not lost and not self._rested_beside_goal(j, state, t_s):
             return False
         self._still_since[j] = None

@@ -6,6 +6,10 @@
 * ``cmpc``: solve time of the central OCP for N vehicles in closed-loop CMPC runs.
 * ``solvers``: interpreted against compiled solvers (``agent/solvers.py``) on every OCP of
   closed-loop runs, interleaved (``deploy/study/solver_bench.py``).
+* ``agent``: one agent's step in closed-loop SCDMPC runs of the formation (in-process, ``--vehicles`` x
+  ``--seeds``): its computation (what the agent's metrics report: its step handlers, solves included),
+  the solver's share, and the rest, the agent's own Python (``overhead``); every agent step, and apart the
+  steps in which the agent solved an OCP (a cluster's leader) and those it did not.
 * ``scaling``: ``scdmpc sim`` with both controllers on the same seeds; the ratio of the maximum
   computation time CMPC / SCDMPC (the paper's Fig. 3).
 * ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
@@ -27,6 +31,7 @@ import argparse
 import os
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +49,11 @@ from deploy.logs.replay import ReplaySchedule
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("kind", choices=("ocp", "cmpc", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos", "solvers",
+    p.add_argument("kind", choices=("ocp", "cmpc", "agent", "scaling", "relay", "matrix", "replay", "lab-memory", "chaos", "solvers",
                                     "plant"),
                    help="what to measure")
     p.add_argument("--vehicles", type=int_list, default=None,
-                   help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, scaling 8,16, plant 4,8,20)")
+                   help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, agent 4, scaling 8,16, plant 4,8,20)")
     p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds per run (default: config)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file")
@@ -111,6 +116,40 @@ def bench_ocp(args: argparse.Namespace) -> list[dict]:
 
 def bench_cmpc(args: argparse.Namespace) -> list[dict]:
     return _solve_rows(args, args.vehicles or [2, 4, 8, 12, 16], "cmpc", full_coupling=False)
+
+
+def _ms_stats(prefix: str, values_ns: list[int]) -> dict:
+    ms = np.array(values_ns, dtype=float) * 1e-6
+    if ms.size == 0:
+        return {}
+    return {f"{prefix}_median_ms": round(float(np.median(ms)), 3), f"{prefix}_p99_ms": round(float(np.percentile(ms, 99)), 3)}
+
+
+def _agent_samples(samples: dict[str, list[tuple[int, int]]], step: int, controllers: list) -> None:
+    """(computation, solver time) [ns] of every agent's step, under "all" and "solving" or "not solving"."""
+    for c in controllers:
+        m = c.result.metrics
+        for key in ("all", "solving" if m.solver_time_ns > 0 else "not solving"):
+            samples[key].append((m.computation_time_ns, m.solver_time_ns))
+
+
+def bench_agent(args: argparse.Namespace) -> list[dict]:
+    """Every agent step of closed-loop runs: computation, solver time and the rest (the agent's own Python)."""
+    rows = []
+    for n in args.vehicles or [4]:
+        cfg = load_config(args.config, [*args.overrides, *([f"sim.duration_s={args.duration}"] if args.duration else [])])
+        samples: dict[str, list[tuple[int, int]]] = {"all": [], "solving": [], "not solving": []}
+        for seed in args.seeds:
+            inprocess.simulate(formation(n, seed, cfg), cfg, "scdmpc", inspect=partial(_agent_samples, samples))
+        for kind, pairs in samples.items():
+            if not pairs:
+                continue
+            total = [t for t, _ in pairs]
+            solver = [s for _, s in pairs]
+            rows.append({"vehicles": n, "steps": kind, "agent_steps": len(pairs), **_ms_stats("step", total),
+                         **_ms_stats("solver", solver), **_ms_stats("overhead", [t - s for t, s in pairs])})
+            print(f"agent: {rows[-1]}", file=sys.stderr)
+    return rows
 
 
 def bench_scaling(args: argparse.Namespace) -> list[dict]:
@@ -431,7 +470,7 @@ def main(args: argparse.Namespace) -> int:
     else:
         pinned = _pin(args.cores)
     t0 = time.monotonic()
-    kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
+    kinds = {"ocp": bench_ocp, "cmpc": bench_cmpc, "agent": bench_agent, "scaling": bench_scaling, "relay": bench_relay, "matrix": bench_matrix,
              "replay": bench_replay, "lab-memory": bench_lab_memory,
              "chaos": bench_chaos, "solvers": bench_solvers, "plant": bench_plant}
     rows = kinds[args.kind](args)

@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.geometry import colliding_pairs, footprint_corners, min_distance_between_samples, rectangles_overlap
+from common.geometry import (
+    colliding_pairs,
+    footprint_corners,
+    min_distance_between_samples,
+    min_distances_between_samples,
+    rectangles_overlap,
+)
 
 L, W = 0.22, 0.107
 
@@ -41,3 +47,17 @@ def test_between_samples_distance_of_parallel_motion():
     t = np.linspace(0, 1, 5)
     a = np.column_stack([t, np.zeros(5)])
     assert min_distance_between_samples(a, a + [0, 0.3]) == pytest.approx(0.3)
+
+
+def test_batched_between_samples_distances_are_each_pairs_own():
+    """P pairs at once: each pair's distance is the one of the pair alone, and a dense search along the
+    segments bounds it from above within the search's resolution."""
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(0, 1, (7, 9, 2)), rng.uniform(0, 1, (7, 9, 2))
+    batch = min_distances_between_samples(a, b)
+    t = np.linspace(0, 1, 2001)[:, None, None]
+    for p in range(7):
+        assert batch[p] == min_distance_between_samples(a[p], b[p])
+        dense = (a[p, :-1] + t * (a[p, 1:] - a[p, :-1])) - (b[p, :-1] + t * (b[p, 1:] - b[p, :-1]))
+        assert batch[p] <= np.hypot(dense[..., 0], dense[..., 1]).min() + 1e-12
+        assert batch[p] >= np.hypot(dense[..., 0], dense[..., 1]).min() - 1e-3

@@ -73,3 +73,24 @@ def test_braking_plan_and_plant_stop_a_reversing_vehicle():
     plant.advance(0, 200_000_000)
     plant.advance(200_000_000, 2_000_000_000)  # no valid command after the first period: the plant brakes
     assert plant.states[0, 3] == 0.0
+
+
+@given(st.integers(1, 6), st.integers(1, 18), st.integers(1, 3), st.integers(0, 2**32 - 1))
+@settings(max_examples=60, deadline=None)
+def test_rollout_many_equals_stage_by_stage_rk4(m, k, substeps, seed):
+    """The loop-free rollout against RK4 stage by stage (``rk4_pose``), for any inputs, reversing included, and
+    any number of sub-steps: to the last bit (plans, checks and the closed loop are exactly what they were)."""
+    rng = np.random.default_rng(seed)
+    z0 = np.column_stack([rng.uniform(0, 4, m), rng.uniform(0, 4, m), rng.uniform(-7, 7, m),
+                          rng.uniform(-0.2, 0.5, m), rng.uniform(-0.6, 0.6, m)])
+    inputs = np.stack([rng.uniform(-0.3, 0.8, (m, k)), rng.uniform(-0.6, 0.6, (m, k))], axis=-1)
+    out = MODEL.rollout_many(z0, inputs, 0.2, substeps)
+    assert out.shape == (m, k + 1, 5)
+    for j in range(m):
+        pose = z0[j, :3].copy()
+        assert np.array_equal(out[j, 0], z0[j])
+        for step in range(k):
+            for _ in range(substeps):
+                pose = MODEL.rk4_pose(pose, inputs[j, step], 0.2 / substeps)
+            assert np.array_equal(out[j, step + 1, :3], pose)
+            assert np.array_equal(out[j, step + 1, 3:], inputs[j, step])

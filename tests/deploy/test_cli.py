@@ -201,3 +201,15 @@ def test_bench_plant_times_both_plants_on_the_same_steps(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [(r["plant"], r["steps"]) for r in rows] == [("ideal", 3), ("cpm", 3)]
     assert all(r["median_ms"] > 0 and r["p99_ms"] >= r["median_ms"] for r in rows)
+
+
+def test_bench_agent_splits_every_agent_step_into_solver_and_the_rest(tmp_path):
+    out = tmp_path / "agent.json"
+    assert main(["bench", "agent", "--vehicles", "2", "--seeds", "1", "--duration", "1", "--cores", "64",
+                 "--set", "controller.compiled_solvers=off", "--json", str(out)]) == 0
+    rows = {r["steps"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["all"]["agent_steps"] == 2 * 5  # 2 agents, 5 steps of 0.2 s
+    assert rows["all"]["agent_steps"] == sum(rows[k]["agent_steps"] for k in ("solving", "not solving") if k in rows)
+    assert rows["solving"]["solver_median_ms"] > 0
+    for r in rows.values():
+        assert 0 < r["overhead_median_ms"] <= r["step_median_ms"] and r["step_p99_ms"] >= r["step_median_ms"]
