@@ -8,7 +8,9 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
    ``command_steps``: normally the previous step's), shifted to now (a plan ends at rest, so each
    shift appends a standing state); i knows it from q's commit of that step. At step 0, and for a
    vehicle that follows no command, it is the braking plan of the vehicle's state (all agents derive
-   the same from the state list). A new plan's first period is C_q's (the period under way).
+   the same from the state list). A new plan's first period is C_q's (the period under way); it starts
+   where C_q has the vehicle now if the vehicle is within ``controller.plan_anchor_m`` of there (unless it
+   arrives at its goal, moving), else where the state list says it is.
 2. Two vehicles *conflict* when their committed plans come closer than ``d_safe + 2 rho`` (rho =
    ``controller.committed_tube_m``): a new plan keeps within rho of its committed plan at every
    sample (the tube), so two vehicles that do not conflict may re-plan at the same time and still
@@ -477,7 +479,8 @@ class CommittedAgent(SingleVehicleAgent):
             obstacle_margins[:, o] = margins(mine, np.repeat(p[None], len(members), 0))
             obstacle_margins[[a for a, j in enumerate(members) if j == q], o] = -cc.safety_distance_m
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
-        res = ocp.solve(s.states[members], refs, self._weights(members), hard, mine, hard=len(hard),
+        start = self._plan_start(members, mine)
+        res = ocp.solve(start, refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                         obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
                         first_inputs=mine[:, 1, SPEED:STEER + 1])
@@ -485,7 +488,7 @@ class CommittedAgent(SingleVehicleAgent):
         s.solves += 1
         s.solver_failures += not res.success
         self.solver_effort += res.work
-        plans = self.model.rollout_many(s.states[members], res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
+        plans = self.model.rollout_many(start, res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
         held = not self._verify(members, mine, plans, others)
         if held:
             plans = mine
@@ -493,6 +496,21 @@ class CommittedAgent(SingleVehicleAgent):
         out = self._cluster_message(members, plans, held, depth) if len(members) > 1 else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:
+        """Where the members' new plans start (M, 5): where their committed plans have them now, for a vehicle
+        within ``controller.plan_anchor_m`` of it, so that the committed plan is a feasible point of the OCP and
+        a standing vehicle does not creep (re-planned from the measured pose, a standing vehicle whose plans only
+        drive forward creeps forward with the positioning's noise, step by step); where the state list says, for
+        one farther off, and for one that arrives (closer to its goal than ``controller.committed_arrival_m``
+        along its path) and moves, so that its last approach takes out its tracking error."""
+        cc = self.cfg.controller
+        measured = self.s.states[members]
+        off = np.hypot(*(measured[:, :2] - mine[:, 0, :2]).T)
+        standing = (np.abs(mine[:, 1, SPEED]) < 1e-9) & (np.abs(mine[:, 0, SPEED]) < 1e-9)
+        left = np.array([self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members])
+        anchored = (off <= cc.plan_anchor_m) & (standing | (left >= cc.committed_arrival_m))
+        return np.where(anchored[:, None], mine[:, 0], measured)
 
     def _weights(self, members: list[int]) -> np.ndarray:
         """Cost weights of the cluster's vehicles: 1, and ``controller.committed_arrival_weight`` for one

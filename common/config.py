@@ -107,6 +107,10 @@ class ControllerConfig:
                                     lo=0.0)
     committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
                                          lo=0.0)
+    plan_anchor_m: float = _f(0.02, "m", "committed: a standing vehicle (its committed plan at rest) within this of where "
+                              "that plan has it plans on from there, not from its measured pose (re-planned from the "
+                              "measured pose, a standing forward-only vehicle creeps forward with the positioning "
+                              "noise); 0: always from the measured pose", lo=0.0)
     plan_tolerance_m: float = _f(0.1, "m", "committed: a vehicle farther than this from where its committed plan says is "
                                  "off its plan (its plan is void; the others near it hold theirs)", lo=0.0)
     committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters (one "

@@ -471,3 +471,28 @@ def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_it
         h.step(k)
     assert h.core.plant.states[1, SPEED] == 0.0
     assert (h.min_distance >= d_safe - 0.01) == safe, h.min_distance
+
+
+@pytest.mark.parametrize("anchor_m", [0.02, 0.0])
+def test_a_vehicle_that_plans_to_stand_stays_where_its_plan_is_despite_the_positioning_noise(monkeypatch, anchor_m):
+    """On the µCar (positioning noise +-2 mm), vehicles whose every new plan is to stand still. Planned from where
+    their committed plans say they are, they stand within a few millimetres for 20 s. Planned from the measured pose
+    (``controller.plan_anchor_m = 0``), every plan starts from a noisy pose, and the vehicle's forward-only tracking
+    takes every pose behind it as a reason to move: it creeps forward by centimetres (a ratchet)."""
+    import agent.ocp as ocp_module
+
+    def stand(self, z0, *args, **kwargs):  # every vehicle stays where the plan starts
+        states = np.repeat(np.asarray(z0, dtype=float).reshape(self.m, 1, 5), self.np_ + 1, axis=1)
+        states[:, :, SPEED:] = 0.0
+        return ocp_module.OcpResult(states, True, "stand", 1, 0.0, 0.0)
+
+    monkeypatch.setattr(ocp_module.MultiVehicleOcp, "solve", stand)
+    cfg = build_config({}, ["sim.duration_s=20", f"controller.plan_anchor_m={anchor_m}"])
+    assert cfg.lab.plant == "cpm" and cfg.lab.localization_noise_m > 0
+    out = simulate(family_scenario("formation", 3, 1, cfg), cfg, "scdmpc")
+    assert out.summary["fallbacks"] == 0  # every step committed a new (standing) plan
+    drift = np.hypot(*(out.trajectory[-1, :, :2] - out.trajectory[0, :, :2]).T)
+    if anchor_m > 0:
+        assert drift.max() < 0.006, drift
+    else:
+        assert drift.min() > 0.02, drift
