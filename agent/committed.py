@@ -508,8 +508,7 @@ class CommittedAgent(SingleVehicleAgent):
         measured = self.s.states[members]
         off = np.hypot(*(measured[:, :2] - mine[:, 0, :2]).T)
         standing = (np.abs(mine[:, 1, SPEED]) < 1e-9) & (np.abs(mine[:, 0, SPEED]) < 1e-9)
-        left = np.array([self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members])
-        anchored = (off <= cc.plan_anchor_m) & (standing | (left >= cc.committed_arrival_m))
+        anchored = (off <= cc.plan_anchor_m) & (standing | (self._left_m(members) >= cc.committed_arrival_m))
         return np.where(anchored[:, None], mine[:, 0], measured)
 
     def _weights(self, members: list[int]) -> np.ndarray:
@@ -518,8 +517,11 @@ class CommittedAgent(SingleVehicleAgent):
         optimum must not buy the others' progress by pushing an arriving vehicle past its goal, which
         forward driving cannot undo."""
         cc = self.cfg.controller
-        left = [self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members]
-        return np.array([cc.committed_arrival_weight if d < cc.committed_arrival_m else 1.0 for d in left])
+        return np.where(self._left_m(members) < cc.committed_arrival_m, cc.committed_arrival_weight, 1.0)
+
+    def _left_m(self, members: list[int]) -> np.ndarray:
+        """(M,) how far each member still has to go along its reference path to its goal [m]."""
+        return np.array([self.refs.trackers[j].path.length_m - (self.refs.trackers[j].s or 0.0) for j in members])
 
     def _verify(self, members: list[int], mine: np.ndarray, plans: np.ndarray,
                 others: list[tuple[int, np.ndarray]]) -> bool:
