@@ -454,7 +454,9 @@ class CommittedAgent(SingleVehicleAgent):
             k = min(len(p), mine.shape[1])
             return float(min_distances_between_samples(mine[rows, :k, :2], np.repeat(p[None, :k, :2], len(rows), 0)).min())
 
-        near = sorted((nearest(q, p), e) for e, (q, p) in enumerate(others) if relevant(q))[:cc.committed_slots]
+        # my members' committed plans over the window are the OCP's own window constraints, not slots
+        near = sorted((nearest(q, p), e) for e, (q, p) in enumerate(others)
+                      if relevant(q) and q not in s.cluster)[:cc.committed_slots]
         slots = [others[e] for _, e in near]
         hard = np.full((len(slots), self.n_p, 2), FAR_AWAY_M)  # a plan cut to a window: far away after it
         for o, (_, p) in enumerate(slots):
@@ -471,19 +473,18 @@ class CommittedAgent(SingleVehicleAgent):
             return np.clip(gap - cc.safety_distance_m - SAFETY_SLACK_M, 0.0, cc.safety_margin_m)
 
         ocp = self.solvers.get(len(members), len(hard), tube=True)
-        pair_margins = margins(mine[[a for a, _ in ocp.pairs]], mine[[b for _, b in ocp.pairs]]) if ocp.pairs else \
-            np.zeros(0)
-        # a vehicle does not avoid its own committed plan: that slot's distance is 0 for it
-        obstacle_margins = np.zeros((len(members), len(slots)))
-        for o, (q, p) in enumerate(slots):
+        a, b = [x for x, _ in ocp.pairs], [y for _, y in ocp.pairs]
+        pair_margins = margins(mine[a], mine[b]) if ocp.pairs else np.zeros(0)
+        window = margins(mine[a, :ocp.window + 1], mine[b, :ocp.window + 1]) if ocp.window else None
+        obstacle_margins = np.zeros((len(members), len(slots)))  # no slot holds a member's plan
+        for o, (_, p) in enumerate(slots):
             obstacle_margins[:, o] = margins(mine, np.repeat(p[None], len(members), 0))
-            obstacle_margins[[a for a, j in enumerate(members) if j == q], o] = -cc.safety_distance_m
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
         res = ocp.solve(start, refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                         obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
-                        first_inputs=mine[:, 1, SPEED:STEER + 1])
+                        first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window)
         s.solver_time_ns += int(res.solve_time_s * 1e9)
         s.solves += 1
         s.solver_failures += not res.success

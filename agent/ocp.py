@@ -24,12 +24,21 @@ input rate |u_k - u_{k-1}| <= rate * dt (u_{k-1} is carried in z_k); for every c
 and each obstacle slot m, k = 1..N_p-1: |p_0 - o_mk|^2 + s_mk >= (d_safe + margin)^2, s >= 0,
 penalized linearly and quadratically (soft: an obstacle is a prediction, not a promise).
 
+The committed variant's *tube OCP* (``tube=True``) differs: every vehicle keeps within a radius of its
+tube's centre line (its committed plan) and avoids every obstacle, the first period's inputs are fixed,
+each pair and each (vehicle, obstacle) has its own margin, the distances hold from sample 2 on and also
+halfway between the samples, and over its *window* (samples 2..``controller.committed_robust_steps``)
+each vehicle of each pair also keeps the pair's distance from the other's tube centre: either may end up
+on its committed plan instead of its new one. (These window constraints once took obstacle slots, each
+for the whole horizon.)
+
 Build once per (M, pairs, K) and reuse: :meth:`solve` only sets parameters and the warm start.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -96,6 +105,8 @@ class MultiVehicleOcp:
         self.cfg = cfg
         self.m = n_vehicles
         self.np_ = cfg.horizon_steps
+        # the samples 2..window at which a tube OCP's vehicles keep away from each other's committed plans
+        self.window = min(cfg.committed_robust_steps, self.np_ - 1) if tube and n_vehicles > 1 else 0
         self.k_obs = n_obstacles if n_vehicles > 0 else 0
         self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
         choice = solver or cfg.solver
@@ -141,7 +152,11 @@ class MultiVehicleOcp:
         n_pair_d = len(self.pairs) if self.tube else 0
         pair_d2 = ca.SX.sym("pair_d_sq", n_pair_d)
         obs_d2 = ca.SX.sym("obs_d_sq", m * k_obs if self.tube else 0)
-        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2, p_tube, rho2, pair_d2, obs_d2)
+        # tube OCP: over the window, each vehicle also keeps each pair's distance to the other's tube centre (its
+        # committed plan): either may end up on its committed plan instead of its new one
+        win = self.window
+        win_d2 = ca.SX.sym("window_d_sq", n_pair_d if win else 0)
+        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2, p_tube, rho2, pair_d2, obs_d2, win_d2)
 
         def ref(k: int, j: int) -> ca.SX:  # k in 1..Np
             base = ((k - 1) * m + j) * 4
@@ -169,6 +184,17 @@ class MultiVehicleOcp:
             ubg.append(hi)
             equality.append(eq)
 
+        def centre(k: int, j: int) -> ca.SX:  # vehicle j's tube centre at sample k = 1..Np
+            return p_tube[2 * ((k - 1) * m + j):2 * ((k - 1) * m + j) + 2]
+
+        def window_constraints(k: int, points: list[ca.SX], other: Callable[[int], ca.SX]) -> None:
+            """Within the window: each vehicle of each pair at least that pair's window distance from where the
+            other's tube centre is (``other(j)``: at sample k, or halfway to the next)."""
+            for e, (a, b) in enumerate(self.pairs):
+                for x, y in ((a, b), (b, a)):
+                    d = points[x] - other(y)
+                    add_g(d[0] ** 2 + d[1] ** 2 - win_d2[e], 0.0, ca.inf, False)
+
         def path_constraints(k: int) -> None:
             z = zs[k]
             if k < n_p:
@@ -186,9 +212,11 @@ class MultiVehicleOcp:
             if k >= 1:
                 if self.tube:
                     for j in range(m):
-                        c = p_tube[2 * ((k - 1) * m + j):2 * ((k - 1) * m + j) + 2]
+                        c = centre(k, j)
                         add_g(rho2[0] - (z[STATE_DIM * j] - c[0]) ** 2 - (z[STATE_DIM * j + 1] - c[1]) ** 2, 0.0, ca.inf,
                               False)
+                if 2 <= k <= win:
+                    window_constraints(k, [z[STATE_DIM * j:STATE_DIM * j + 2] for j in range(m)], lambda j: centre(k, j))
                 if k < n_p and k >= (2 if self.tube else 1):
                     for j in (range(m) if self.tube else range(min(m, 1))):
                         for o in range(k_obs):
@@ -206,6 +234,8 @@ class MultiVehicleOcp:
             for e, (a, b) in enumerate(self.pairs):
                 d = mid[a] - mid[b]
                 add_g(d[0] ** 2 + d[1] ** 2 - pair_d2[e], 0.0, ca.inf, False)
+            if k < win:
+                window_constraints(k, mid, lambda j: (centre(k, j) + centre(k + 1, j)) / 2)
             if 1 <= k < n_p - 1:
                 for j in range(m):
                     for o in range(k_obs):
@@ -275,17 +305,22 @@ class MultiVehicleOcp:
                                   for k in range(n_p)], dtype=int).reshape(n_p, k_obs)
 
     def _margin_parameters(self, margin_m: float | None, pair_margins_m: np.ndarray | None,
-                           obstacle_margins_m: np.ndarray | None) -> list[np.ndarray]:
+                           obstacle_margins_m: np.ndarray | None, window_margins_m: np.ndarray | None,
+                           tube: bool) -> list[np.ndarray]:
         if not self.tube:
             return []
         base = self.cfg.safety_margin_m if margin_m is None else margin_m
         pairs = np.full(len(self.pairs), base) if pair_margins_m is None else np.asarray(pair_margins_m, float)
+        window = pairs if window_margins_m is None else np.asarray(window_margins_m, float)
         obs = np.full((self.m, self.k_obs), base) if obstacle_margins_m is None else \
             np.asarray(obstacle_margins_m, float).reshape(self.m, -1)
         padded = np.full((self.m, self.k_obs), base)
         padded[:, :min(obs.shape[1], self.k_obs)] = obs[:, :self.k_obs]
         d = self.cfg.safety_distance_m
-        return [(d + pairs) ** 2, ((d + padded) ** 2).ravel()]
+        if not self.window:
+            return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), np.zeros(0)]
+        # no tube given: no committed plans to keep away from
+        return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), (d + window) ** 2 if tube else np.zeros(len(self.pairs))]
 
     def _tube_parameters(self, z0: np.ndarray, tube: tuple[np.ndarray, float] | None) -> list[np.ndarray]:
         if not self.tube:
@@ -323,7 +358,8 @@ class MultiVehicleOcp:
               obstacles: np.ndarray | None = None, warm_states: np.ndarray | None = None,
               margin_m: float | None = None, hard: int = 0, tube: tuple[np.ndarray, float] | None = None,
               stop_at_end: bool = False, pair_margins_m: np.ndarray | None = None,
-              obstacle_margins_m: np.ndarray | None = None, first_inputs: np.ndarray | None = None) -> OcpResult:
+              obstacle_margins_m: np.ndarray | None = None, first_inputs: np.ndarray | None = None,
+              window_margins_m: np.ndarray | None = None) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
@@ -337,7 +373,10 @@ class MultiVehicleOcp:
         OCP only, which also makes every vehicle avoid the obstacles; none given: no tube); stop_at_end: every vehicle stands still at k = N_p;
         pair_margins_m (pairs,), obstacle_margins_m (M, K): a tube OCP's margin per vehicle pair and per
         (vehicle, obstacle slot), default margin_m; first_inputs (M, 2): the inputs of the first period are
-        fixed to these (the committed variant: the period already under way follows the committed plan).
+        fixed to these (the committed variant: the period already under way follows the committed plan);
+        window_margins_m (pairs,): a tube OCP's margin per vehicle pair over its window (samples 2..``window``, and
+        halfway between them), where each vehicle also keeps away from the other's tube centre (its committed plan),
+        default pair_margins_m.
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -350,7 +389,8 @@ class MultiVehicleOcp:
                             np.transpose(obs, (1, 0, 2)).ravel(),
                             [(self.cfg.safety_distance_m + (self.cfg.safety_margin_m if margin_m is None else margin_m)) ** 2],
                             *self._tube_parameters(z0, tube),
-                            *self._margin_parameters(margin_m, pair_margins_m, obstacle_margins_m)])
+                            *self._margin_parameters(margin_m, pair_margins_m, obstacle_margins_m, window_margins_m,
+                                                    tube is not None)])
         if warm_states is None:
             warm_states = reference_guess(z0, references)
         x0 = np.zeros(self.n_w)

@@ -56,3 +56,32 @@ def test_reference_yaw_is_aligned_to_the_vehicle_not_wrapped():
     refs[0, :, 2] = [3.0, 3.1, 3.2]
     out = align_reference_yaw(refs, np.array([-3.1]))
     assert out[0, :, 2] == pytest.approx(np.array([3.0, 3.1, 3.2]) - 2 * np.pi)
+
+
+def _platoon(robust_steps: int):
+    """Vehicle 1 drives 0.35 m ahead of vehicle 0, both committed to 0.5 m/s; both are asked to stop at once."""
+    from dataclasses import replace
+
+    cc = replace(CFG.controller, committed_robust_steps=robust_steps)
+    ocp = MultiVehicleOcp(MODEL, cc, 2, None, 0, tube=True)
+    z0 = np.array([[1.0, 2.0, 0.0, 0.5, 0.0], [1.35, 2.0, 0.0, 0.5, 0.0]])
+    committed = np.array([np.vstack([z0[j], np.column_stack([_line_ref(z0[j, 0], 2.0, 0.0, 0.5), np.zeros(15)])])
+                          for j in range(2)])
+    refs = np.array([_line_ref(1.0, 2.0, 0.0, 0.0), _line_ref(1.35, 2.0, 0.0, 0.0)])
+    res = ocp.solve(z0, refs, np.ones(2), tube=(committed[:, 1:, :2], 5.0), pair_margins_m=np.zeros(1),
+                    window_margins_m=np.zeros(1), first_inputs=committed[:, 1, 3:5])
+    assert res.success
+    # vehicle 1's new plan against vehicle 0's committed plan (which vehicle 0 may still be on)
+    return ocp, np.hypot(*(res.states[1, :, :2] - committed[0, :, :2]).T)
+
+
+def test_a_tube_ocp_keeps_each_vehicle_away_from_the_others_committed_plan_over_its_window():
+    ocp, gap = _platoon(4)
+    assert ocp.window == 4
+    assert gap[2:5].min() >= CFG.controller.safety_distance_m - 1e-4
+    # after the window only the new plans keep apart: vehicle 0's old plan would run into vehicle 1's new one
+    assert gap[6:].min() < CFG.controller.safety_distance_m - 0.05
+    # without a window, vehicle 1 brakes into the committed plan of vehicle 0 at once
+    ocp, gap = _platoon(1)
+    assert ocp.window == 1
+    assert gap[2:5].min() < CFG.controller.safety_distance_m - 0.03
