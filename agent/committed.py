@@ -464,13 +464,18 @@ class CommittedAgent(SingleVehicleAgent):
 
         # each pair's margin: the full safety margin, or what the committed plans leave of it (so that the
         # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible), over the
-        # samples the OCP constrains (2 on); a: (P, T+1, >=2), b: (P, k, >=2)
+        # samples the OCP constrains (2 on), less the check's SAFETY_SLACK_M, unless both committed plans stand
+        # (slower than PARKED_SPEED_MPS): with it, every new plan of a standing pair that its references pull
+        # together (two vehicles stuck nose to nose) came 0.1 mm closer, step after step, down to d_safe, and
+        # µCars a few millimetres off their plans overlapped; a: (P, T+1, 5), b: (P, k, 5)
         def margins(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             k = min(a.shape[1], b.shape[1])
             if k <= 2:
                 return np.zeros(len(a))
             gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
-            return np.clip(gap - cc.safety_distance_m - SAFETY_SLACK_M, 0.0, cc.safety_margin_m)
+            standing = (np.abs(a[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS) & \
+                (np.abs(b[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS)
+            return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
 
         ocp = self.solvers.get(len(members), len(hard), tube=True)
         a, b = [x for x, _ in ocp.pairs], [y for _, y in ocp.pairs]

@@ -496,3 +496,25 @@ def test_a_vehicle_that_plans_to_stand_stays_where_its_plan_is_despite_the_posit
         assert drift.max() < 0.006, drift
     else:
         assert drift.min() > 0.02, drift
+
+
+@pytest.mark.parametrize("plant", ["ideal", "cpm"])
+def test_two_vehicles_stuck_facing_each_other_do_not_inch_closer(plant):
+    """Two vehicles at rest nose to nose, 6 mm beyond the safety distance, each with its goal behind the other:
+    driving forward, neither can get out of the other's way, and their references pull them on. A pair's margin is
+    what the committed plans leave of it, less the check's tolerance (0.1 mm) only while one of them moves: with the
+    tolerance, each new plan of the standing pair came that much closer, step after step, down to the safety
+    distance, and µCars standing a few millimetres off their plans then overlapped."""
+    d_safe = CFG.controller.safety_distance_m
+    start = d_safe + 0.006
+    sc = Scenario((4.0, 2.0), ((1.8, 1.0, 0.0), (1.8 + start, 1.0, np.pi)), ((3.6, 1.0, 0.0), (0.4, 1.0, np.pi)))
+    closest = []
+
+    def check(step, controllers):
+        plans = [c.result.plans[c.id] for c in controllers]
+        closest.append(min_distance_between_samples(plans[0][:, :2], plans[1][:, :2]))
+
+    cfg = build_config({}, ["sim.duration_s=20", f"lab.plant={plant}"])
+    out = simulate(sc, cfg, "scdmpc", inspect=check)
+    assert len(closest) == 100 and out.summary["collisions"] == 0
+    assert min(closest) >= start - 1e-3, min(closest)
