@@ -509,11 +509,15 @@ class CommittedAgent(SingleVehicleAgent):
         a standing vehicle does not creep (re-planned from the measured pose, a standing vehicle whose plans only
         drive forward creeps forward with the positioning's noise, step by step); where the state list says, for
         one farther off, and for one that arrives (closer to its goal than ``controller.committed_arrival_m``
-        along its path) and moves, so that its last approach takes out its tracking error."""
+        along its path) and moves (at ``PARKED_SPEED_MPS`` or faster), so that its last approach takes out its
+        tracking error."""
         cc = self.cfg.controller
         measured = self.s.states[members]
         off = np.hypot(*(measured[:, :2] - mine[:, 0, :2]).T)
-        standing = (np.abs(mine[:, 1, SPEED]) < 1e-9) & (np.abs(mine[:, 0, SPEED]) < 1e-9)
+        # standing: slower than PARKED_SPEED_MPS now and over the next period (an arriving vehicle that creeps the
+        # last millimetres, planned from its measured poses, crept on with the positioning noise, into a vehicle
+        # standing nose to nose with it: formation of 8, seed 5, 50 ms Ethernet, 30 ms WiFi)
+        standing = (np.abs(mine[:, :2, SPEED]) < PARKED_SPEED_MPS).all(axis=1)
         anchored = (off <= cc.plan_anchor_m) & (standing | (self._left_m(members) >= cc.committed_arrival_m))
         return np.where(anchored[:, None], mine[:, 0], measured)
 
