@@ -462,28 +462,13 @@ class CommittedAgent(SingleVehicleAgent):
         for o, (_, p) in enumerate(slots):
             hard[o, :len(p) - 1] = p[1:, :2]
 
-        # each pair's margin: the full safety margin, or what the committed plans leave of it (so that the
-        # committed plans stay feasible, and a tight pair cannot make the whole problem infeasible), over the
-        # samples the OCP constrains (2 on), less the check's SAFETY_SLACK_M, unless both committed plans stand
-        # (slower than PARKED_SPEED_MPS): with it, every new plan of a standing pair that its references pull
-        # together (two vehicles stuck nose to nose) came 0.1 mm closer, step after step, down to d_safe, and
-        # µCars a few millimetres off their plans overlapped; a: (P, T+1, 5), b: (P, k, 5)
-        def margins(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            k = min(a.shape[1], b.shape[1])
-            if k <= 2:
-                return np.zeros(len(a))
-            gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
-            standing = (np.abs(a[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS) & \
-                (np.abs(b[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS)
-            return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
-
         ocp = self.solvers.get(len(members), len(hard), tube=True)
         a, b = [x for x, _ in ocp.pairs], [y for _, y in ocp.pairs]
-        pair_margins = margins(mine[a], mine[b]) if ocp.pairs else np.zeros(0)
-        window = margins(mine[a, :ocp.window + 1], mine[b, :ocp.window + 1]) if ocp.window else None
+        pair_margins = self._margins(mine[a], mine[b]) if ocp.pairs else np.zeros(0)
+        window = self._margins(mine[a, :ocp.window + 1], mine[b, :ocp.window + 1]) if ocp.window else None
         obstacle_margins = np.zeros((len(members), len(slots)))  # no slot holds a member's plan
         for o, (_, p) in enumerate(slots):
-            obstacle_margins[:, o] = margins(mine, np.repeat(p[None], len(members), 0))
+            obstacle_margins[:, o] = self._margins(mine, np.repeat(p[None], len(members), 0))
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
         res = ocp.solve(start, refs, self._weights(members), hard, mine, hard=len(hard),
@@ -502,6 +487,22 @@ class CommittedAgent(SingleVehicleAgent):
         out = self._cluster_message(members, plans, held, depth) if len(members) > 1 else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _margins(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Each pair's margin (P,) for plans a (P, T+1, 5) and b (P, k, 5): the full safety margin, or what the
+        committed plans leave of it (so that the committed plans stay feasible, and a tight pair cannot make the
+        whole problem infeasible), over the samples the OCP constrains (2 on), less the check's ``SAFETY_SLACK_M``,
+        unless both plans stand (slower than ``PARKED_SPEED_MPS``): with it, every new plan of a standing pair that
+        its references pull together (two vehicles stuck nose to nose) came 0.1 mm closer, step after step, down to
+        d_safe, and µCars a few millimetres off their plans overlapped."""
+        cc = self.cfg.controller
+        k = min(a.shape[1], b.shape[1])
+        if k <= 2:
+            return np.zeros(len(a))
+        gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
+        standing = (np.abs(a[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS) & \
+            (np.abs(b[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS)
+        return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
 
     def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:
         """Where the members' new plans start (M, 5): where their committed plans have them now, for a vehicle

@@ -24,8 +24,10 @@ def test_every_word_ends_at_the_goal_with_bounded_curvature(start, goal, radius)
     for path in paths:
         pts = dubins.sample(path, 0.005)
         assert pts[0, :3] == pytest.approx(start)
-        assert math.hypot(pts[-1, 0] - goal[0], pts[-1, 1] - goal[1]) < 1e-9
-        assert _yaw_err(pts[-1, 2], goal[2]) < 1e-9
+        # 1e-7 m: near-degenerate words (a goal nanometres beside the start: a whole loop) lose up to the square root
+        # of the machine precision in their arc lengths (found: 1.3e-9 m at a goal 6e-8 m beside the start)
+        assert math.hypot(pts[-1, 0] - goal[0], pts[-1, 1] - goal[1]) < 1e-7
+        assert _yaw_err(pts[-1, 2], goal[2]) < 1e-7
         ds = np.diff(pts[:, 3])
         curvature = np.abs(np.diff(pts[:, 2]))[ds > 1e-9] / ds[ds > 1e-9]
         assert curvature.max(initial=0) <= 1 / radius + 1e-6
