@@ -90,6 +90,12 @@ def interaction_radii_m(cfg: Config) -> tuple[float, float]:
     return hearing, hearing + 2 * v * cc.dt_s
 
 
+def stands(plans: np.ndarray) -> np.ndarray:
+    """(P,) bool for plans (P, K, 5): slower than ``PARKED_SPEED_MPS`` at every sample (a vehicle that creeps the
+    last millimetres stands)."""
+    return np.abs(plans[..., SPEED]).max(axis=-1) < PARKED_SPEED_MPS
+
+
 def shifted_committed(plan: np.ndarray, periods: int = 1) -> np.ndarray:
     """A plan (T+1, 5) that ends at rest, ``periods`` periods later: the first states dropped, the last
     repeated at a standstill."""
@@ -417,7 +423,7 @@ class CommittedAgent(SingleVehicleAgent):
         it past its goal into the row behind it."""
         sc, state = self.cfg.scenario, self.s.states[q]
         goal = self.refs.trackers[q].path.points[-1, :3]
-        standing = max(abs(state[SPEED]), float(np.abs(self.s.committed[q][:, SPEED]).max())) < PARKED_SPEED_MPS
+        standing = abs(state[SPEED]) < PARKED_SPEED_MPS and bool(stands(self.s.committed[q]))
         return bool(standing and np.hypot(*(state[:2] - goal[:2])) <= sc.goal_tolerance_m
                     and abs(np.remainder(state[2] - goal[2] + np.pi, 2 * np.pi) - np.pi) <= sc.goal_tolerance_rad)
 
@@ -500,8 +506,7 @@ class CommittedAgent(SingleVehicleAgent):
         if k <= 2:
             return np.zeros(len(a))
         gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
-        standing = (np.abs(a[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS) & \
-            (np.abs(b[:, :k, SPEED]).max(axis=1) < PARKED_SPEED_MPS)
+        standing = stands(a[:, :k]) & stands(b[:, :k])
         return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
 
     def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:
@@ -518,7 +523,7 @@ class CommittedAgent(SingleVehicleAgent):
         # standing: slower than PARKED_SPEED_MPS now and over the next period (an arriving vehicle that creeps the
         # last millimetres, planned from its measured poses, crept on with the positioning noise, into a vehicle
         # standing nose to nose with it: formation of 8, seed 5, 50 ms Ethernet, 30 ms WiFi)
-        standing = (np.abs(mine[:, :2, SPEED]) < PARKED_SPEED_MPS).all(axis=1)
+        standing = stands(mine[:, :2])
         anchored = (off <= cc.plan_anchor_m) & (standing | (self._left_m(members) >= cc.committed_arrival_m))
         return np.where(anchored[:, None], mine[:, 0], measured)
 

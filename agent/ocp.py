@@ -306,7 +306,7 @@ class MultiVehicleOcp:
 
     def _margin_parameters(self, margin_m: float | None, pair_margins_m: np.ndarray | None,
                            obstacle_margins_m: np.ndarray | None, window_margins_m: np.ndarray | None,
-                           tube: bool) -> list[np.ndarray]:
+                           tube_given: bool) -> list[np.ndarray]:
         if not self.tube:
             return []
         base = self.cfg.safety_margin_m if margin_m is None else margin_m
@@ -320,7 +320,7 @@ class MultiVehicleOcp:
         if not self.window:
             return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), np.zeros(0)]
         # no tube given: no committed plans to keep away from
-        return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), (d + window) ** 2 if tube else np.zeros(len(self.pairs))]
+        return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), (d + window) ** 2 if tube_given else np.zeros(len(self.pairs))]
 
     def _tube_parameters(self, z0: np.ndarray, tube: tuple[np.ndarray, float] | None) -> list[np.ndarray]:
         if not self.tube:
