@@ -66,12 +66,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.controller import Status, StepResult, plan_command, states_at_step
-from agent.ocp import FAR_AWAY_M
+from agent.ocp import FAR_AWAY_M, MultiVehicleOcp
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
 from common.geometry import min_distances_between_samples
 from common.messages import PHASE_CLUSTER, PHASE_COMMIT, AgentMetrics, PlanMessage, VehicleStates
-from common.model import SPEED, STEER
+from common.model import SPEED, STEER, YAW
 from common.scenario import ReferencePath
 
 TUBE_SLACK_M = 1e-3  # a verified plan keeps within rho + this of its committed plan
@@ -477,10 +477,12 @@ class CommittedAgent(SingleVehicleAgent):
             obstacle_margins[:, o] = self._margins(mine, np.repeat(p[None], len(members), 0))
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
+        fronts = self._front_distances(members, mine, slots, ocp) if ocp.front_m else None
         res = ocp.solve(start, refs, self._weights(members), hard, mine, hard=len(hard),
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                         obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
-                        first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window)
+                        first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
+                        front_distances_m=fronts)
         s.solver_time_ns += int(res.solve_time_s * 1e9)
         s.solves += 1
         s.solver_failures += not res.success
@@ -508,6 +510,30 @@ class CommittedAgent(SingleVehicleAgent):
         gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
         standing = stands(a[:, :k]) & stands(b[:, :k])
         return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
+
+    def _front_distances(self, members: list[int], mine: np.ndarray, slots: list[tuple[int, np.ndarray]],
+                         ocp: MultiVehicleOcp) -> np.ndarray:
+        """The tube OCP's front distances (``front_distances_m``, (M, M - 1 + K)): at the end of its plan, each
+        member's front point, ``controller.committed_front_clearance_m`` ahead, keeps the safety distance (or what its
+        committed plan leaves of it, so that it stays feasible) from each vehicle that stands (its committed plan, or
+        its plan in the slot, at rest), where that plan has it: one that stops with its nose against a standing
+        vehicle leaves one of them nowhere to go forward. None for a member that arrives (closer to its goal than
+        ``controller.committed_arrival_m``: it stops there for good), nor from a plan cut to the window."""
+        cc = self.cfg.controller
+        ends = mine[:, -1]
+        tips = ends[:, :2] + ocp.front_m * np.column_stack([np.cos(ends[:, YAW]), np.sin(ends[:, YAW])])
+        standing = stands(mine)
+        drives_on = self._left_m(members) >= cc.committed_arrival_m
+        out = np.zeros((len(members), len(members) - 1 + ocp.k_obs))
+        for j in np.flatnonzero(drives_on):
+            others = [(mine[q], q) for q in range(len(members)) if q != j]
+            others += [(p, None) for _, p in slots]
+            for e, (plan, q) in enumerate(others):
+                if len(plan) < mine.shape[1]:
+                    continue  # a plan cut to the window ends far away
+                if standing[q] if q is not None else stands(plan):
+                    out[j, e] = min(cc.safety_distance_m, float(np.hypot(*(tips[j] - plan[-1, :2]))))
+        return out
 
     def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:
         """Where the members' new plans start (M, 5): where their committed plans have them now, for a vehicle

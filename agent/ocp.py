@@ -30,7 +30,9 @@ each pair and each (vehicle, obstacle) has its own margin, the distances hold fr
 halfway between the samples, and over its *window* (samples 2..``controller.committed_robust_steps``)
 each vehicle of each pair also keeps the pair's distance from the other's tube centre: either may end up
 on its committed plan instead of its new one. (These window constraints once took obstacle slots, each
-for the whole horizon.)
+for the whole horizon.) At the last sample each vehicle's front point, ``controller.committed_front_clearance_m``
+ahead, keeps a given distance (``front_distances_m``) from where each other vehicle's tube centre and each
+obstacle end: fixed points, so that the constraint holds a nose back from a standing vehicle.
 
 Build once per (M, pairs, K) and reuse: :meth:`solve` only sets parameters and the warm start.
 """
@@ -107,6 +109,8 @@ class MultiVehicleOcp:
         self.np_ = cfg.horizon_steps
         # the samples 2..window at which a tube OCP's vehicles keep away from each other's committed plans
         self.window = min(cfg.committed_robust_steps, self.np_ - 1) if tube and n_vehicles > 1 else 0
+        # how far ahead of a tube OCP's vehicle its front point is, which keeps a distance from the others at the end
+        self.front_m = cfg.committed_front_clearance_m if tube else 0.0
         self.k_obs = n_obstacles if n_vehicles > 0 else 0
         self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
         choice = solver or cfg.solver
@@ -156,7 +160,12 @@ class MultiVehicleOcp:
         # committed plan): either may end up on its committed plan instead of its new one
         win = self.window
         win_d2 = ca.SX.sym("window_d_sq", n_pair_d if win else 0)
-        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2, p_tube, rho2, pair_d2, obs_d2, win_d2)
+        # tube OCP: at the plan's end (at rest) each vehicle's front point (``front_m`` ahead) keeps a distance from
+        # where each other vehicle's committed plan ends (its tube centre's end) and from each obstacle's end
+        front = self.front_m
+        n_front = m * (m - 1 + k_obs) if front else 0
+        front_d2 = ca.SX.sym("front_d_sq", n_front)  # [j][the other members in order, then the obstacles]
+        params = ca.vertcat(p_z0, p_ref, p_w, p_obs, d2, p_tube, rho2, pair_d2, obs_d2, win_d2, front_d2)
 
         def ref(k: int, j: int) -> ca.SX:  # k in 1..Np
             base = ((k - 1) * m + j) * 4
@@ -225,6 +234,19 @@ class MultiVehicleOcp:
                             add_g((z[STATE_DIM * j] - ob[0]) ** 2 + (z[STATE_DIM * j + 1] - ob[1]) ** 2 + ss[k][o] - need,
                                   0.0, ca.inf, False)
 
+        def front_constraints(z: ca.SX) -> None:
+            """Tube OCP, at the last sample (at rest): each vehicle's front point ``front_m`` ahead keeps its distance
+            from where each other member's committed plan ends and from each obstacle's end (a forward-only vehicle
+            that stops with its nose against another cannot drive on). The others' ends are fixed: the
+            constraint holds one vehicle's nose back, not the others from passing in front of it."""
+            for j in range(m):
+                pos = z[STATE_DIM * j:STATE_DIM * j + 2]
+                tip = pos + front * ca.vertcat(ca.cos(z[STATE_DIM * j + YAW]), ca.sin(z[STATE_DIM * j + YAW]))
+                others = [centre(n_p, q) for q in range(m) if q != j] + [obs(n_p, o) for o in range(k_obs)]
+                for e, there in enumerate(others):
+                    d = tip - there
+                    add_g(d[0] ** 2 + d[1] ** 2 - front_d2[j * (m - 1 + k_obs) + e], 0.0, ca.inf, False)
+
         def midpoint_constraints(k: int, z_next: ca.SX) -> None:
             """Tube OCP: the safety distance also halfway between samples k and k+1 (the straight line
             between them), written with the stage's own dynamics so that it stays a stage-k constraint."""
@@ -259,6 +281,8 @@ class MultiVehicleOcp:
                 for e in range(STATE_DIM * m):
                     add_g(zs[k + 1][e] - z_next[e], 0.0, 0.0, True)
             path_constraints(k)
+            if front and k == n_p:
+                front_constraints(zs[k])
             if self.tube and k < n_p:
                 midpoint_constraints(k, z_next)
             # cost terms of stage k
@@ -322,6 +346,15 @@ class MultiVehicleOcp:
         # no tube given: no committed plans to keep away from
         return [(d + pairs) ** 2, ((d + padded) ** 2).ravel(), (d + window) ** 2 if tube_given else np.zeros(len(self.pairs))]
 
+    def _front_parameters(self, distances_m: np.ndarray | None) -> list[np.ndarray]:
+        if not self.front_m:
+            return []
+        n = self.m * (self.m - 1 + self.k_obs)
+        d = np.zeros(n) if distances_m is None else np.asarray(distances_m, float).ravel()
+        if d.size != n:
+            raise ValueError(f"front_distances_m has {d.size} entries; this OCP takes {n}")
+        return [d ** 2]
+
     def _tube_parameters(self, z0: np.ndarray, tube: tuple[np.ndarray, float] | None) -> list[np.ndarray]:
         if not self.tube:
             if tube is not None:
@@ -359,7 +392,7 @@ class MultiVehicleOcp:
               margin_m: float | None = None, hard: int = 0, tube: tuple[np.ndarray, float] | None = None,
               stop_at_end: bool = False, pair_margins_m: np.ndarray | None = None,
               obstacle_margins_m: np.ndarray | None = None, first_inputs: np.ndarray | None = None,
-              window_margins_m: np.ndarray | None = None) -> OcpResult:
+              window_margins_m: np.ndarray | None = None, front_distances_m: np.ndarray | None = None) -> OcpResult:
         """Solve for M vehicles.
 
         z0: (M, 5) initial states; references: (M, N_p, 4) [x, y, yaw, v] for k = 1..N_p;
@@ -376,7 +409,9 @@ class MultiVehicleOcp:
         fixed to these (the committed variant: the period already under way follows the committed plan);
         window_margins_m (pairs,): a tube OCP's margin per vehicle pair over its window (samples 2..``window``, and
         halfway between them), where each vehicle also keeps away from the other's tube centre (its committed plan),
-        default pair_margins_m.
+        default pair_margins_m; front_distances_m (M, M - 1 + K): a tube OCP's distances at the last sample from each
+        vehicle's front point to the end of each other vehicle's tube centre (in order) and of each obstacle slot,
+        default 0 (none).
         """
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
@@ -390,7 +425,8 @@ class MultiVehicleOcp:
                             [(self.cfg.safety_distance_m + (self.cfg.safety_margin_m if margin_m is None else margin_m)) ** 2],
                             *self._tube_parameters(z0, tube),
                             *self._margin_parameters(margin_m, pair_margins_m, obstacle_margins_m, window_margins_m,
-                                                    tube is not None)])
+                                                    tube is not None),
+                            *self._front_parameters(front_distances_m)])
         if warm_states is None:
             warm_states = reference_guess(z0, references)
         x0 = np.zeros(self.n_w)

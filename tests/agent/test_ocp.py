@@ -85,3 +85,36 @@ def test_a_tube_ocp_keeps_each_vehicle_away_from_the_others_committed_plan_over_
     ocp, gap = _platoon(1)
     assert ocp.window == 1
     assert gap[2:5].min() < CFG.controller.safety_distance_m - 0.03
+
+
+def _nose_to_side(front_m: float):
+    """A vehicle drives straight (in a tube up to 0.2 m beyond x = 1.6) towards another that stands across its way (a hard obstacle), and
+    its reference runs on through it; its front point (``front_m`` ahead) must keep the safety distance from the other
+    at the end of its plan."""
+    from dataclasses import replace
+
+    cc = replace(CFG.controller, committed_front_clearance_m=front_m)
+    ocp = MultiVehicleOcp(MODEL, cc, 1, None, 1, tube=True)
+    z0 = np.array([[1.0, 2.0, 0.0, 0.5, 0.0]])
+    ref = _line_ref(1.0, 2.0, 0.0, 0.5)
+    centres = np.column_stack([np.minimum(ref[:, 0], 1.6), ref[:, 1]])
+    standing = np.tile([2.0, 2.03], (15, 1))  # 3 cm aside: straight at it is a saddle point
+    d = CFG.controller.safety_distance_m
+    res = ocp.solve(z0, ref[None], np.ones(1), standing[None], hard=1, tube=(centres[None], 0.2), stop_at_end=True,
+                    obstacle_margins_m=np.zeros((1, 1)), first_inputs=np.array([[0.5, 0.0]]),
+                    front_distances_m=np.array([[d]]) if front_m else None)
+    assert res.success
+    end = res.states[0, -1]
+    tip = end[:2] + 0.15 * np.array([np.cos(end[2]), np.sin(end[2])])
+    return ocp, float(np.hypot(*(tip - standing[-1])))
+
+
+def test_a_tube_ocp_keeps_a_vehicle_from_ending_its_plan_with_its_nose_against_another():
+    d = CFG.controller.safety_distance_m
+    ocp, tip_gap = _nose_to_side(0.15)
+    assert ocp.front_m == 0.15
+    assert tip_gap >= d - 1e-4
+    # without the front clearance it drives on until the centres are d_safe apart: its nose 0.1 m from the other
+    ocp, tip_gap = _nose_to_side(0.0)
+    assert ocp.front_m == 0.0
+    assert tip_gap < d - 0.05
