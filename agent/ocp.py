@@ -410,9 +410,7 @@ class MultiVehicleOcp:
         window_margins_m (pairs,): a tube OCP's margin per vehicle pair over its window (samples 2..``window``, and
         halfway between them), where each vehicle also keeps away from the other's tube centre (its committed plan),
         default pair_margins_m; front_distances_m (M, M - 1 + K): a tube OCP's distances at the last sample from each
-        vehicle's front point to the end of each other vehicle's tube centre (in order) and of each obstacle slot,
-        default 0 (none).
-        """
+        vehicle's front point to the end of each other's tube centre (in order) and of each obstacle, default 0."""
         m, n_p = self.m, self.np_
         z0 = np.asarray(z0, dtype=float).reshape(m, STATE_DIM)
         references = align_reference_yaw(references, z0[:, YAW])
