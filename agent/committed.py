@@ -399,8 +399,33 @@ class CommittedAgent(SingleVehicleAgent):
             s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
         if s.turns_until >= s.step and len(component) > 1:
             colour = greedy_colouring(s.conflicts, component)
-            s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
+            broken = self._broken(component)
+            # vehicles whose committed plans break d_safe later in the horizon (one was on its new plan, the
+            # other's command was lost: safe over the window only) re-plan every other step, their colours in turn
+            # (every step, they took the turns from the others for as long as they stayed broken)
+            turn = colour[broken[s.step // 2 % len(broken)]] if broken and s.step % 2 == 0 \
+                else s.step % (max(colour.values()) + 1)
+            s.moving = colour[self.id] == turn
             s.cluster, s.higher = (self.id,), ()
+
+    def _broken(self, component: list[int]) -> list[int]:
+        """The vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
+        ``SAFETY_SLACK_M``) from another's now and over the period under way (samples 0-2) and come closer later: where a vehicle is on its new plan and another's command was lost, the two plans
+        keep d_safe over the window only (:meth:`_constraints`), and must be re-planned apart before it ends. (A pair
+        that stands closer already is not one: counted too, such pairs took every turn, and the others none.) Every
+        agent that knows the same committed plans derives the same."""
+        s = self.s
+        known = [q for q in component if q in s.committed]
+        pairs = [(a, b) for i, a in enumerate(known) for b in known[i + 1:] if b in s.conflicts.get(a, ())]
+        if not pairs:
+            return []
+        a = np.array([s.committed[x][:, :2] for x, _ in pairs])
+        b = np.array([s.committed[y][:, :2] for _, y in pairs])
+        d = self.cfg.controller.safety_distance_m - SAFETY_SLACK_M
+        # apart now and over the period under way, closer later: a pair that already stands closer is not a break
+        broken = (min_distances_between_samples(a[:, :3], b[:, :3]) >= d) & \
+            (min_distances_between_samples(a[:, 2:], b[:, 2:]) < d)
+        return sorted({v for (x, y), c in zip(pairs, broken) if c for v in (x, y)})
 
     def _not_taken(self, q: int) -> bool:
         """Vehicle q committed a new plan in the previous step, and the state list says it follows an older

@@ -518,3 +518,31 @@ def test_two_vehicles_stuck_facing_each_other_do_not_inch_closer(plant):
     out = simulate(sc, cfg, "scdmpc", inspect=check)
     assert len(closest) == 100 and out.summary["collisions"] == 0
     assert min(closest) >= start - 1e-3, min(closest)
+
+
+def test_vehicles_whose_committed_plans_meet_after_the_window_are_found_and_re_plan_first():
+    """Vehicle 0 drives east at 0.5 m/s; vehicle 1's (old) plan crosses its path and is 0.1 m from it at sample 8,
+    after the robust window (one was on its new plan, the other's command was lost); vehicle 2 is far away."""
+    from agent.committed import CommitStep, conflict_graph, conflict_threshold_m, greedy_colouring
+
+    sc = family_scenario("crossing", 3, 1, CFG)
+    agent = CommittedAgent(0, sc.paths(CFG), CFG, None)
+    t = np.arange(16) * CFG.controller.dt_s
+
+    def plan(x0, y0, vx, vy):
+        return np.column_stack([x0 + vx * t, y0 + vy * t, np.zeros(16), np.full(16, np.hypot(vx, vy)), np.zeros(16)])
+
+    p0 = plan(1.0, 2.0, 0.5, 0.0)
+    p1 = plan(p0[8, 0], p0[8, 1] - 0.1 - 0.5 * t[8], 0.0, 0.5)  # 0.1 m below vehicle 0 at sample 8
+    committed = {0: p0, 1: p1, 2: plan(4.0, 0.5, 0.0, 0.0)}
+    states = np.array([c[0] for c in committed.values()])
+    agent.s = CommitStep(step=11, sim_time_ns=0, deadline_ns=None, states=states, controlled=np.ones(3, bool),
+                         in_range=(1, 2), recipients=(1, 2), committed=committed,
+                         conflicts=conflict_graph(committed, conflict_threshold_m(CFG)))
+    assert min_distance_between_samples(p0[:5, :2], p1[:5, :2]) >= CFG.controller.safety_distance_m  # the window
+    assert agent._broken([0, 1, 2]) == [0, 1]
+    colour = greedy_colouring(agent.s.conflicts, [0, 1, 2])
+    assert colour[0] != colour[1]
+    # apart, nobody is broken
+    agent.s.committed = {0: p0, 1: plan(p0[8, 0], p0[8, 1] - 0.5 - 0.5 * t[8], 0.0, 0.5), 2: committed[2]}
+    assert agent._broken([0, 1, 2]) == []
