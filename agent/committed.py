@@ -410,10 +410,11 @@ class CommittedAgent(SingleVehicleAgent):
 
     def _broken(self, component: list[int]) -> list[int]:
         """The vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
-        ``SAFETY_SLACK_M``) from another's now and over the period under way (samples 0-2) and come closer later: where a vehicle is on its new plan and another's command was lost, the two plans
-        keep d_safe over the window only (:meth:`_constraints`), and must be re-planned apart before it ends. (A pair
-        that stands closer already is not one: counted too, such pairs took every turn, and the others none.) Every
-        agent that knows the same committed plans derives the same."""
+        ``SAFETY_SLACK_M``) from another's now and over the period under way (samples 0-2), and come closer later.
+        Where a vehicle is on its new plan and another's command was lost, the two plans keep d_safe over the window
+        only (:meth:`_constraints`) and must be re-planned apart before it ends. (A pair that stands closer already
+        is not one: counted too, such pairs took every turn, and the others none.) Every agent that knows the same
+        committed plans derives the same."""
         s = self.s
         known = [q for q in component if q in s.committed]
         pairs = [(a, b) for i, a in enumerate(known) for b in known[i + 1:] if b in s.conflicts.get(a, ())]

@@ -88,9 +88,9 @@ def test_a_tube_ocp_keeps_each_vehicle_away_from_the_others_committed_plan_over_
 
 
 def _nose_to_side(front_m: float):
-    """A vehicle drives straight (in a tube up to 0.2 m beyond x = 1.6) towards another that stands across its way (a hard obstacle), and
-    its reference runs on through it; its front point (``front_m`` ahead) must keep the safety distance from the other
-    at the end of its plan."""
+    """A vehicle drives straight (in a tube up to 0.2 m beyond x = 1.6) towards another that stands across its way
+    (a hard obstacle), and its reference runs on through it; its front point (``front_m`` ahead) must keep the safety
+    distance from the other at the end of its plan."""
     from dataclasses import replace
 
     cc = replace(CFG.controller, committed_front_clearance_m=front_m)
