@@ -546,19 +546,17 @@ class CommittedAgent(SingleVehicleAgent):
         vehicle leaves one of them nowhere to go forward. None for a member that arrives (closer to its goal than
         ``controller.committed_arrival_m``: it stops there for good), nor from a plan cut to the window."""
         cc = self.cfg.controller
+        m = len(members)
         ends = mine[:, -1]
         tips = ends[:, :2] + ocp.front_m * np.column_stack([np.cos(ends[:, YAW]), np.sin(ends[:, YAW])])
-        standing = stands(mine)
-        drives_on = self._left_m(members) >= cc.committed_arrival_m
-        out = np.zeros((len(members), len(members) - 1 + ocp.k_obs))
-        for j in np.flatnonzero(drives_on):
-            others = [(mine[q], q) for q in range(len(members)) if q != j]
-            others += [(p, None) for _, p in slots]
-            for e, (plan, q) in enumerate(others):
-                if len(plan) < mine.shape[1]:
-                    continue  # a plan cut to the window ends far away
-                if standing[q] if q is not None else stands(plan):
-                    out[j, e] = min(cc.safety_distance_m, float(np.hypot(*(tips[j] - plan[-1, :2]))))
+        # every other vehicle's end (the members, then the slots) and whether it stands (a cut plan ends far away)
+        there = np.array([*ends[:, :2], *(p[-1, :2] for _, p in slots)]).reshape(-1, 2)
+        still = np.array([*stands(mine), *(len(p) == mine.shape[1] and bool(stands(p)) for _, p in slots)])
+        need = np.minimum(cc.safety_distance_m, np.hypot(*(tips[:, None] - there[None]).transpose(2, 0, 1)))
+        need = np.where(still[None] & (self._left_m(members) >= cc.committed_arrival_m)[:, None], need, 0.0)
+        columns = np.array([[q for q in range(m + len(slots)) if q != j] for j in range(m)], dtype=int).reshape(m, -1)
+        out = np.zeros((m, m - 1 + ocp.k_obs))
+        out[:, :columns.shape[1]] = np.take_along_axis(need, columns, axis=1)
         return out
 
     def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:
