@@ -25,7 +25,8 @@ and each obstacle slot m, k = 1..N_p-1: |p_0 - o_mk|^2 + s_mk >= (d_safe + margi
 penalized linearly and quadratically (soft: an obstacle is a prediction, not a promise).
 
 The committed variant's *tube OCP* (``tube=True``) differs: every vehicle keeps within a radius of its
-tube's centre line (its committed plan) and avoids every obstacle, the first period's inputs are fixed,
+tube's centre line (its committed plan) and avoids every obstacle as a hard constraint (no slacks: the
+obstacles are plans that others committed to), the first period's inputs are fixed,
 each pair and each (vehicle, obstacle) has its own margin, the distances hold from sample 2 on and also
 halfway between the samples, and over its *window* (samples 2..``controller.committed_robust_steps``)
 each vehicle of each pair also keeps the pair's distance from the other's tube centre: either may end up
@@ -112,13 +113,15 @@ class MultiVehicleOcp:
         # how far ahead of a tube OCP's vehicle its front point is, which keeps a distance from the others at the end
         self.front_m = cfg.committed_front_clearance_m if tube else 0.0
         self.k_obs = n_obstacles if n_vehicles > 0 else 0
+        # a slack per obstacle slot and stage (soft obstacles); a tube OCP's obstacles are hard, without slacks (fixed
+        # at 0 as bounds they made fatrop's restoration run away)
+        self.n_slack = 0 if tube else self.k_obs
         self.pairs = [(a, b) for a in range(n_vehicles) for b in range(a + 1, n_vehicles)] if pairs is None else list(pairs)
         choice = solver or cfg.solver
         if choice == "auto":
-            # the committed variant's tube OCPs: ipopt (measured: fatrop ran to 1001 iterations, 7-8 s, on
-            # 6-vehicle clusters in crossing N = 8, its max_iter not bounding its restoration phase; ipopt
-            # solved the same problems in at most 24 iterations, 162 ms)
-            choice = "ipopt" if tube or n_vehicles > cfg.solver_fatrop_max_vehicles else "fatrop"
+            # the committed variant's tube OCPs (at most committed_cluster_max or committed_component_max vehicles): fatrop;
+            # others: fatrop up to solver_fatrop_max_vehicles, ipopt beyond (docs/controller.md item 7)
+            choice = "fatrop" if tube or n_vehicles <= cfg.solver_fatrop_max_vehicles else "ipopt"
         self.solver_name = choice
         self.source = source or SolverSource("off")
         # ``descriptor``: the problem's name in the solver cache; a compiled solver found by it comes with the
@@ -140,7 +143,7 @@ class MultiVehicleOcp:
         # long: one symbolic construction of the NLP in stage order (fatrop's structure detection needs
         # each stage's variables and constraints together); helpers would pass the growing w/g/lbw/ubw
         # lists and a dozen symbols back and forth without making it clearer
-        m, n_p, k_obs, cfg = self.m, self.np_, self.k_obs, self.cfg
+        m, n_p, k_obs, n_slack, cfg = self.m, self.np_, self.k_obs, self.n_slack, self.cfg
         f = self.model.casadi_step(cfg.dt_s)
         rate = self.model.input_rate_limit(cfg.dt_s)
         u_lo, u_hi = self.model.input_lower, self.model.input_upper
@@ -185,7 +188,10 @@ class MultiVehicleOcp:
         cost = 0
         zs = [ca.SX.sym(f"z{k}", STATE_DIM * m) for k in range(n_p + 1)]
         us = [ca.SX.sym(f"u{k}", INPUT_DIM * m) for k in range(n_p)]
-        ss = [ca.SX.sym(f"s{k}", k_obs) for k in range(n_p)]
+        ss = [ca.SX.sym(f"s{k}", n_slack) for k in range(n_p)]
+
+        def slack(k: int, o: int) -> ca.SX | float:  # obstacle o's slack at stage k (a tube OCP's obstacles are hard)
+            return ss[k][o] if n_slack else 0.0
 
         def add_g(expr: ca.SX, lo: float, hi: float, eq: bool) -> None:
             g.append(expr)
@@ -231,7 +237,7 @@ class MultiVehicleOcp:
                         for o in range(k_obs):
                             ob = obs(k, o)
                             need = obs_d2[j * k_obs + o] if self.tube else d2
-                            add_g((z[STATE_DIM * j] - ob[0]) ** 2 + (z[STATE_DIM * j + 1] - ob[1]) ** 2 + ss[k][o] - need,
+                            add_g((z[STATE_DIM * j] - ob[0]) ** 2 + (z[STATE_DIM * j + 1] - ob[1]) ** 2 + slack(k, o) - need,
                                   0.0, ca.inf, False)
 
         def front_constraints(z: ca.SX) -> None:
@@ -262,7 +268,7 @@ class MultiVehicleOcp:
                 for j in range(m):
                     for o in range(k_obs):
                         d = mid[j] - (obs(k, o) + obs(k + 1, o)) / 2
-                        add_g(d[0] ** 2 + d[1] ** 2 + ss[k][o] - obs_d2[j * k_obs + o], 0.0, ca.inf, False)
+                        add_g(d[0] ** 2 + d[1] ** 2 + slack(k, o) - obs_d2[j * k_obs + o], 0.0, ca.inf, False)
 
         for k in range(n_p + 1):
             w.append(zs[k])
@@ -273,8 +279,8 @@ class MultiVehicleOcp:
                 lbw += list(np.tile(u_lo, m))
                 ubw += list(np.tile(u_hi, m))
                 w.append(ss[k])
-                lbw += [0.0] * k_obs
-                ubw += [0.0 if k == 0 else ca.inf] * k_obs
+                lbw += [0.0] * n_slack
+                ubw += [0.0 if k == 0 else ca.inf] * n_slack
             if k < n_p:  # fatrop's structure detection wants each stage's gap-closing constraints first
                 z_next = ca.vertcat(*[f(zs[k][STATE_DIM * j:STATE_DIM * (j + 1)], us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)])
                                       for j in range(m)])
@@ -295,7 +301,7 @@ class MultiVehicleOcp:
                 if k < n_p:
                     du = us[k][INPUT_DIM * j:INPUT_DIM * (j + 1)] - zj[SPEED:STEER + 1]
                     cost += p_w[j] * (cfg.speed_rate_weight * du[0] ** 2 + cfg.steering_rate_weight * du[1] ** 2)
-            if k < n_p and k_obs:
+            if k < n_p and n_slack:
                 cost += cfg.obstacle_penalty * (ca.sum1(ss[k]) + ca.sumsqr(ss[k]))
 
         self._lbw, self._ubw = np.array(lbw, dtype=float), np.array(ubw, dtype=float)
@@ -319,14 +325,14 @@ class MultiVehicleOcp:
 
     def _index_maps(self) -> None:
         """Where each state, input and slack sits in the stage-ordered decision vector."""
-        m, n_p, k_obs = self.m, self.np_, self.k_obs
-        stage = STATE_DIM * m + INPUT_DIM * m + k_obs
+        m, n_p, n_slack = self.m, self.np_, self.n_slack
+        stage = STATE_DIM * m + INPUT_DIM * m + n_slack
         self._z_index = np.array([[k * stage + STATE_DIM * j + e for e in range(STATE_DIM)] for k in range(n_p + 1)
                                   for j in range(m)]).reshape(n_p + 1, m, STATE_DIM)
         self._u_index = np.array([[k * stage + STATE_DIM * m + INPUT_DIM * j + e for e in range(INPUT_DIM)]
                                   for k in range(n_p) for j in range(m)]).reshape(n_p, m, INPUT_DIM)
-        self._s_index = np.array([[k * stage + (STATE_DIM + INPUT_DIM) * m + o for o in range(k_obs)]
-                                  for k in range(n_p)], dtype=int).reshape(n_p, k_obs)
+        self._s_index = np.array([[k * stage + (STATE_DIM + INPUT_DIM) * m + o for o in range(n_slack)]
+                                  for k in range(n_p)], dtype=int).reshape(n_p, n_slack)
 
     def _margin_parameters(self, margin_m: float | None, pair_margins_m: np.ndarray | None,
                            obstacle_margins_m: np.ndarray | None, window_margins_m: np.ndarray | None,
@@ -374,7 +380,7 @@ class MultiVehicleOcp:
         lbw[self._z_index[0]] = z0  # the initial state is fixed through its bounds
         ubw[self._z_index[0]] = z0
         if hard:
-            ubw[self._s_index[:, :min(hard, self.k_obs)]] = 0.0
+            ubw[self._s_index[:, :min(hard, self.n_slack)]] = 0.0
         if stop_at_end:
             lbw[self._z_index[n_p, :, SPEED]] = 0.0
             ubw[self._z_index[n_p, :, SPEED]] = 0.0
@@ -401,7 +407,7 @@ class MultiVehicleOcp:
         initial guess (inputs read from its columns 3:5), default: along the references;
         margin_m: added to the safety distance in this solve (default: config safety_margin_m);
         hard: the first ``hard`` obstacles are hard constraints in this solve (their slacks are
-        bounded to 0: plans that others committed to, not predictions); tube: (centres (M, N_p, 2) for
+        bounded to 0: plans that others committed to, not predictions; a tube OCP's always are); tube: (centres (M, N_p, 2) for
         k = 1..N_p, radius [m]): every vehicle keeps within the radius of its centre at every k (a tube
         OCP only, which also makes every vehicle avoid the obstacles; none given: no tube); stop_at_end: every vehicle stands still at k = N_p;
         pair_margins_m (pairs,), obstacle_margins_m (M, K): a tube OCP's margin per vehicle pair and per

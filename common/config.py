@@ -62,9 +62,11 @@ class ControllerConfig:
     safety_margin_m: float = _f(0.02, "m", "added to the safety distance inside the OCP", lo=0.0)
     obstacle_slots: int = _f(2, "1", "non-neighbour vehicles avoided as predicted obstacles", lo=0, hi=8)
     obstacle_penalty: float = _f(1000.0, "1/m^2", "weight of the obstacle slack (soft constraint)", lo=0.0)
-    solver: str = _f("auto", "-", "NLP solver: auto (fatrop up to solver_fatrop_max_vehicles, else ipopt; ipopt for the committed variant's OCPs), fatrop, ipopt",
+    solver: str = _f("auto", "-", "NLP solver: auto (fatrop for the committed variant's OCPs; others fatrop up to "
+                     "solver_fatrop_max_vehicles, else ipopt), fatrop, ipopt",
                      choices=("auto", "fatrop", "ipopt"))
-    solver_fatrop_max_vehicles: int = _f(6, "vehicles", "auto: the largest problem solved with fatrop (beyond it, ipopt)",
+    solver_fatrop_max_vehicles: int = _f(6, "vehicles", "auto: the largest problem of the paper variant and CMPC solved "
+                                         "with fatrop (beyond it, ipopt)",
                                          lo=1, hi=64)
     solver_mu_init: float = _f(1e-2, "1", "initial barrier parameter of the interior-point solver", lo=1e-12, hi=1.0)
     solver_bound_push: float = _f(1e-4, "1", "how far the solver moves the initial guess inside the bounds (bound_push; "

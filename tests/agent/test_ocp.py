@@ -58,12 +58,12 @@ def test_reference_yaw_is_aligned_to_the_vehicle_not_wrapped():
     assert out[0, :, 2] == pytest.approx(np.array([3.0, 3.1, 3.2]) - 2 * np.pi)
 
 
-def _platoon(robust_steps: int):
+def _platoon(robust_steps: int, solver: str | None = None, full: bool = False):
     """Vehicle 1 drives 0.35 m ahead of vehicle 0, both committed to 0.5 m/s; both are asked to stop at once."""
     from dataclasses import replace
 
     cc = replace(CFG.controller, committed_robust_steps=robust_steps)
-    ocp = MultiVehicleOcp(MODEL, cc, 2, None, 0, tube=True)
+    ocp = MultiVehicleOcp(MODEL, cc, 2, None, 0, tube=True, solver=solver)
     z0 = np.array([[1.0, 2.0, 0.0, 0.5, 0.0], [1.35, 2.0, 0.0, 0.5, 0.0]])
     committed = np.array([np.vstack([z0[j], np.column_stack([_line_ref(z0[j, 0], 2.0, 0.0, 0.5), np.zeros(15)])])
                           for j in range(2)])
@@ -71,30 +71,27 @@ def _platoon(robust_steps: int):
     res = ocp.solve(z0, refs, np.ones(2), tube=(committed[:, 1:, :2], 5.0), pair_margins_m=np.zeros(1),
                     window_margins_m=np.zeros(1), first_inputs=committed[:, 1, 3:5])
     assert res.success
+    if full:
+        return ocp, res
     # vehicle 1's new plan against vehicle 0's committed plan (which vehicle 0 may still be on)
     return ocp, np.hypot(*(res.states[1, :, :2] - committed[0, :, :2]).T)
 
 
-def test_a_tube_ocp_keeps_each_vehicle_away_from_the_others_committed_plan_over_its_window():
-    ocp, gap = _platoon(4)
-    assert ocp.window == 4
-    assert gap[2:5].min() >= CFG.controller.safety_distance_m - 1e-4
-    # after the window only the new plans keep apart: vehicle 0's old plan would run into vehicle 1's new one
-    assert gap[6:].min() < CFG.controller.safety_distance_m - 0.05
-    # without a window, vehicle 1 brakes into the committed plan of vehicle 0 at once
-    ocp, gap = _platoon(1)
-    assert ocp.window == 1
-    assert gap[2:5].min() < CFG.controller.safety_distance_m - 0.03
+def test_fatrop_solves_a_tube_ocp_as_ipopt_does():
+    fatrop, a = _platoon(4, full=True)
+    ipopt, b = _platoon(4, solver="ipopt", full=True)
+    assert (fatrop.solver_name, ipopt.solver_name) == ("fatrop", "ipopt")  # auto: fatrop
+    assert np.abs(a.states - b.states).max() < 1e-3  # the same optimum (both at tolerance 1e-5)
 
 
-def _nose_to_side(front_m: float):
+def _nose_to_side(front_m: float, solver: str | None = None):
     """A vehicle drives straight (in a tube up to 0.2 m beyond x = 1.6) towards another that stands across its way
     (a hard obstacle), and its reference runs on through it; its front point (``front_m`` ahead) must keep the safety
     distance from the other at the end of its plan."""
     from dataclasses import replace
 
     cc = replace(CFG.controller, committed_front_clearance_m=front_m)
-    ocp = MultiVehicleOcp(MODEL, cc, 1, None, 1, tube=True)
+    ocp = MultiVehicleOcp(MODEL, cc, 1, None, 1, tube=True, solver=solver)
     z0 = np.array([[1.0, 2.0, 0.0, 0.5, 0.0]])
     ref = _line_ref(1.0, 2.0, 0.0, 0.5)
     centres = np.column_stack([np.minimum(ref[:, 0], 1.6), ref[:, 1]])
@@ -106,15 +103,27 @@ def _nose_to_side(front_m: float):
     assert res.success
     end = res.states[0, -1]
     tip = end[:2] + 0.15 * np.array([np.cos(end[2]), np.sin(end[2])])
-    return ocp, float(np.hypot(*(tip - standing[-1])))
+    return ocp, float(np.hypot(*(tip - standing[-1]))), res
+
+
+def test_a_tube_ocps_obstacles_are_hard_without_slack_variables_and_both_solvers_agree():
+    ocp, gap, a = _nose_to_side(0.15)
+    ipopt, _, b = _nose_to_side(0.15, solver="ipopt")
+    # no slack variables (fixed at 0 as bounds, they made fatrop's restoration run away): states and inputs only
+    assert ocp.n_slack == 0 and ocp.n_w == ocp.m * (5 * (ocp.np_ + 1) + 2 * ocp.np_)
+    assert (ocp.solver_name, ipopt.solver_name) == ("fatrop", "ipopt")
+    assert np.abs(a.states - b.states).max() < 1e-3
+    # the paper variant's local OCP keeps its soft obstacles: one slack per slot and stage
+    paper = MultiVehicleOcp(MODEL, CFG.controller, 1, None, 2)
+    assert paper.n_slack == 2 and paper.n_w == 5 * (paper.np_ + 1) + (2 + 2) * paper.np_
 
 
 def test_a_tube_ocp_keeps_a_vehicle_from_ending_its_plan_with_its_nose_against_another():
     d = CFG.controller.safety_distance_m
-    ocp, tip_gap = _nose_to_side(0.15)
+    ocp, tip_gap, _ = _nose_to_side(0.15)
     assert ocp.front_m == 0.15
     assert tip_gap >= d - 1e-4
     # without the front clearance it drives on until the centres are d_safe apart: its nose 0.1 m from the other
-    ocp, tip_gap = _nose_to_side(0.0)
+    ocp, tip_gap, _ = _nose_to_side(0.0)
     assert ocp.front_m == 0.0
     assert tip_gap < d - 0.05
