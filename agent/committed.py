@@ -398,18 +398,31 @@ class CommittedAgent(SingleVehicleAgent):
             # not agree, whatever the messages said; the state list shows it to everyone alike
             s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
         if s.turns_until >= s.step and len(component) > 1:
-            colour = greedy_colouring(s.conflicts, component)
-            broken = self._broken(component)
-            # vehicles whose committed plans break d_safe later in the horizon (one was on its new plan, the
-            # other's command was lost: safe over the window only) re-plan every other step, their colours in turn
-            # (every step, they took the turns from the others for as long as they stayed broken)
-            turn = colour[broken[s.step // 2 % len(broken)]] if broken and s.step % 2 == 0 \
-                else s.step % (max(colour.values()) + 1)
-            s.moving = colour[self.id] == turn
             s.cluster, s.higher = (self.id,), ()
+            broken = self._broken(component)
+            if broken and s.step % 2 == 0:
+                # vehicles whose committed plans break d_safe later in the horizon (one on its new plan, the other's
+                # command lost) re-plan every other step, in turn by id, each with those it is broken with as one
+                # cluster (alone, against the other's plan running into it, neither had a feasible plan)
+                vehicles = sorted({v for pair in broken for v in pair})
+                group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
+                s.moving = self.id in group
+                s.cluster = group if s.moving else s.cluster
+            else:
+                colour = greedy_colouring(s.conflicts, component)
+                s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
 
-    def _broken(self, component: list[int]) -> list[int]:
-        """The vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
+    def _broken_group(self, first: int, broken: list[tuple[int, int]]) -> tuple[int, ...]:
+        """``first`` and the vehicles it is broken with (through broken pairs), at most committed_cluster_max."""
+        adj: dict[int, list[int]] = {}
+        for x, y in broken:
+            adj.setdefault(x, []).append(y)
+            adj.setdefault(y, []).append(x)
+        adjacency = {v: tuple(sorted(q)) for v, q in adj.items()}
+        return tuple(sorted(_grow({first}, [first], adjacency, set(adj), self.cfg.controller.committed_cluster_max)))
+
+    def _broken(self, component: list[int]) -> list[tuple[int, int]]:
+        """The pairs of vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
         ``SAFETY_SLACK_M``) from another's now and over the period under way (samples 0-2), and come closer later.
         Where a vehicle is on its new plan and another's command was lost, the two plans keep d_safe over the window
         only (:meth:`_constraints`) and must be re-planned apart before it ends. (A pair that stands closer already
@@ -426,7 +439,7 @@ class CommittedAgent(SingleVehicleAgent):
         # apart now and over the period under way, closer later: a pair that already stands closer is not a break
         broken = (min_distances_between_samples(a[:, :3], b[:, :3]) >= d) & \
             (min_distances_between_samples(a[:, 2:], b[:, 2:]) < d)
-        return sorted({v for (x, y), c in zip(pairs, broken) if c for v in (x, y)})
+        return [pair for pair, c in zip(pairs, broken) if c]
 
     def _not_taken(self, q: int) -> bool:
         """Vehicle q committed a new plan in the previous step, and the state list says it follows an older

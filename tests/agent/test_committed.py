@@ -540,7 +540,8 @@ def test_vehicles_whose_committed_plans_meet_after_the_window_are_found_and_re_p
                          in_range=(1, 2), recipients=(1, 2), committed=committed,
                          conflicts=conflict_graph(committed, conflict_threshold_m(CFG)))
     assert min_distance_between_samples(p0[:5, :2], p1[:5, :2]) >= CFG.controller.safety_distance_m  # the window
-    assert agent._broken([0, 1, 2]) == [0, 1]
+    assert agent._broken([0, 1, 2]) == [(0, 1)]
+    assert agent._broken_group(1, [(0, 1)]) == (0, 1)  # re-planned together, one cluster
     colour = greedy_colouring(agent.s.conflicts, [0, 1, 2])
     assert colour[0] != colour[1]
     # apart, nobody is broken
