@@ -161,7 +161,10 @@ class Fleet:
                     if name in self.reported_exits and name != "lab":
                         raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
                 if time.monotonic() > deadline:
-                    raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s")
+                    hint = ("; agents build their solvers first (an 8-vehicle fleet took 65 s here, interpreted): wait longer "
+                            "with --set lab.ready_timeout_s=S, or compile them once with scdmpc build-solvers") \
+                        if what == "agents" else ""
+                    raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s{hint}")
                 try:
                     kind, key, sample_kind = self.events.get(timeout=0.05)
                 except queue.Empty:
