@@ -407,19 +407,17 @@ class CommittedAgent(SingleVehicleAgent):
                 vehicles = sorted({v for pair in broken for v in pair})
                 group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
                 s.moving = self.id in group
-                s.cluster = group if s.moving else s.cluster
+                s.cluster = group if s.moving else (self.id,)
             else:
                 colour = greedy_colouring(s.conflicts, component)
                 s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
 
     def _broken_group(self, first: int, broken: list[tuple[int, int]]) -> tuple[int, ...]:
         """``first`` and the vehicles it is broken with (through broken pairs), at most committed_cluster_max."""
-        adj: dict[int, list[int]] = {}
+        adj: dict[int, tuple[int, ...]] = {}
         for x, y in broken:
-            adj.setdefault(x, []).append(y)
-            adj.setdefault(y, []).append(x)
-        adjacency = {v: tuple(sorted(q)) for v, q in adj.items()}
-        return tuple(sorted(_grow({first}, [first], adjacency, set(adj), self.cfg.controller.committed_cluster_max)))
+            adj[x], adj[y] = (*adj.get(x, ()), y), (*adj.get(y, ()), x)
+        return tuple(sorted(_grow({first}, [first], adj, set(adj), self.cfg.controller.committed_cluster_max)))
 
     def _broken(self, component: list[int]) -> list[tuple[int, int]]:
         """The pairs of vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
