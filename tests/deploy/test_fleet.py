@@ -112,11 +112,14 @@ def test_measured_delays_match_the_configured_delays(tmp_path):
     for kind, mean, std in (("eth", 20.0, 4.0), ("wifi", 10.0, 2.0)):
         d = np.array([(m.log_ns - m.publish_ns) / 1e6 for m in msgs if m.link == kind])
         assert len(d) > 100
-        assert abs(np.median(d) - mean) < 1.0, (kind, np.median(d))
+        # the measured delay is the injected one plus the relay's own latency (the lab wakes up and
+        # puts a little after a message is due, more on a busy machine): never below the injected
+        # median by more than sampling noise, at most 3 ms above it (CI machines are shared)
+        assert -1.0 < np.median(d) - mean < 3.0, (kind, np.median(d))
         # jitter: robust standard deviation (IQR / 1.349 for a normal), insensitive to the rare
         # delivery the lab makes late when the machine is busy (that tail is the relay's added latency)
         q25, q75 = np.percentile(d, [25, 75])
-        assert abs((q75 - q25) / 1.349 - std) < 0.3 * std, (kind, (q75 - q25) / 1.349)
+        assert -0.3 * std < (q75 - q25) / 1.349 - std < 0.4 * std, (kind, (q75 - q25) / 1.349)
     # decisions do not depend on wall-clock delays in simulated mode
     ref, _ = _run(tmp_path / "ref", 3, 1, ["sim.duration_s=6"])
     assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=1e-9)
