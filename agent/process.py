@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import sys
@@ -33,6 +34,10 @@ from common.runspec import RunSpec, process_input
 from common.transport import Inbox, open_session, reliable_publisher, stamp_now
 
 
+class _StartAborted(Exception):
+    """Raised from the build's progress callback when the agent is told to stop while it starts."""
+
+
 class AgentShell:
     """Wires one controller (an SCDMPC agent or the central CMPC) to Zenoh."""
 
@@ -49,9 +54,8 @@ class AgentShell:
         self.limits = sanity.Limits.of(self.cfg, spec.scenario)
         self._link_pubs: dict[int, Any] = {}
         self.subscription_changes = 0
-        t0 = time.perf_counter()
-        self.core: Controller = make_controller(spec.controller, node, spec.scenario.paths(self.cfg), self.cfg)
-        self.build_s = time.perf_counter() - t0
+        self.core: Controller  # built in run(), once the session is open (see build)
+        self.build_s = 0.0
         self.period_ns = int(self.cfg.controller.dt_s * self.cfg.lab.time_scale * 1e9)
         self._sent = True  # the current step's result has been sent (or there is no step yet)
         self._recv_ns = 0
@@ -59,10 +63,33 @@ class AgentShell:
     def _say(self, text: str) -> None:
         print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
+    def build(self, session: Any) -> None:
+        """Build the controller (its solvers: seconds to a minute), telling the launcher after each solver on the
+        startup key, so that it waits for a slow start-up that progresses and not for one that hangs."""
+        pub = session.declare_publisher(self.keys.startup(self.node))
+        t0 = time.perf_counter()
+
+        def on_built(done: int, total: int) -> None:
+            if self.stop or os.getppid() != self.parent_pid:
+                raise _StartAborted  # a stop (or the launcher's end) during start-up: do not build the rest
+            pub.put(json.dumps({"built": done, "of": total}).encode())
+
+        try:
+            self.core = make_controller(self.spec.controller, self.node, self.spec.scenario.paths(self.cfg), self.cfg,
+                                        on_built=on_built)
+        finally:
+            pub.undeclare()
+        self.build_s = time.perf_counter() - t0
+
     def run(self) -> int:
         with open_session(self.spec.client_config(self.credential)) as session:
             self.session = session
             k = self.keys
+            try:
+                self.build(session)
+            except _StartAborted:
+                self._say("stopped while building the solvers")
+                return 0
             state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
             if self.direct and self.node.is_agent:
                 self._subscribe(set())  # every link into this agent, before its token says it is up

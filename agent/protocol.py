@@ -38,6 +38,7 @@ notice on, so no agent of the component waits for a message that will not come.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -111,11 +112,16 @@ class SolverBank:
         return self.source.holds(self.descriptor(m, slots, tube))
 
     @staticmethod
-    def for_fleet(cfg: Config, n_vehicles: int, solve_log: dict[int, list[float]] | None = None) -> SolverBank:
-        """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now."""
+    def for_fleet(cfg: Config, n_vehicles: int, solve_log: dict[int, list[float]] | None = None,
+                  on_built: Callable[[int, int], None] | None = None) -> SolverBank:
+        """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now; ``on_built(done, total)``
+        after each one (an agent's start-up progress)."""
         bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)
-        for m, k, tube in SolverBank.fleet_problems(cfg, n_vehicles):
+        problems = SolverBank.fleet_problems(cfg, n_vehicles)
+        for i, (m, k, tube) in enumerate(problems):
             bank.get(m, k, tube)
+            if on_built is not None:
+                on_built(i + 1, len(problems))
         return bank
 
     @staticmethod

@@ -284,7 +284,9 @@ class LabConfig:
                     choices=("simulated", "realtime"))
     time_scale: float = _f(1.0, "1", "real time only: wall seconds per simulated second (2 = half speed)", lo=0.01,
                            hi=100.0)
-    ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up", lo=0.1, hi=3600.0)
+    ready_timeout_s: float = _f(60.0, "s", "how long the launcher waits for every process to come up; while agents build "
+                                   "their solvers, for the next one to be built (the real-time clock: also for step 0)",
+                             lo=0.1, hi=3600.0)
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
                                lo=0.01, hi=600.0)
     untimed_first_step: bool = _f(True, "-", "real time (and in-process modelled timing): start the clock once every "

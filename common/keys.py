@@ -11,6 +11,7 @@ key                                    what
 ``P/agent/<i>/plan``                   agent i egress: protocol messages, to the fabric
 ``P/eth/<q>/<i>``                      fabric -> agent i: agent q's messages (Ethernet link q->i)
 ``P/agent/<i>/metrics``                agent i -> lab: per-step metrics
+``P/agent/<i>/startup``                agent i -> launcher: solvers built so far, while it starts (JSON)
 ``P/alive/agent/<i>``, ``P/alive/lab``  liveliness tokens (``<i>``: a vehicle id or ``central``)
 ``P/lab/control``                      launcher -> lab: start / stop
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
@@ -76,6 +77,12 @@ class Keys:
 
     def all_metrics(self) -> str:
         return f"{self.prefix}/agent/*/metrics"
+
+    def startup(self, node: Node | int) -> str:
+        return f"{self.prefix}/agent/{_seg(node)}/startup"
+
+    def all_startup(self) -> str:
+        return f"{self.prefix}/agent/*/startup"
 
     def agent_alive(self, node: Node | int) -> str:
         return f"{self.prefix}/alive/agent/{_seg(node)}"

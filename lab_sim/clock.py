@@ -28,8 +28,11 @@ POLL_NS = 20_000_000
 
 def run(lab: Any) -> None:
     """Wait for the launcher's start, then run the configured clock until the end or a stop."""
-    deadline = time.monotonic() + max(lab.cfg.lab.ready_timeout_s, 1.0) * 2
+    wait_s = max(lab.cfg.lab.ready_timeout_s, 1.0) * 2
+    deadline, waits = time.monotonic() + wait_s, 0
     while not lab.started.is_set() and not lab.stop_requested:
+        if lab.start_waits != waits:  # the launcher says it is still bringing agents up
+            deadline, waits = time.monotonic() + wait_s, lab.start_waits
         if time.monotonic() > deadline:
             lab.say("no start signal; giving up")
             return

@@ -65,6 +65,7 @@ class LabProcess:
         self.events: list[tuple[int, int, Delivery]] = []  # (due wall ns, seq, delivery) heap
         self._seq = itertools.count()
         self.started = threading.Event()
+        self.start_waits = 0  # "wait" controls: the launcher still brings agents up (each restarts the start timeout)
         self.stop_requested = False
         self.foreign = 0  # messages from other processes on the keys only the lab publishes on
         self.stopped_early: dict[str, Any] | None = None  # who asked the run to stop, at which step
@@ -184,6 +185,8 @@ class LabProcess:
             text = payload.decode(errors="replace").strip()
             if text == "start":
                 self.started.set()
+            elif text == "wait":  # the launcher still waits for agents that build their solvers
+                self.start_waits += 1
             elif text == "stop":
                 self.request_stop("a stop on the control key")
             else:

@@ -62,6 +62,20 @@ def _progress_report(info: Any) -> tuple[int, int, list[int]] | None:
     return step, max(total, 1), lost[:64]
 
 
+def _startup_report(payload: bytes) -> tuple[int, int] | None:
+    """(solvers built, of) of an agent's startup report, or None if it is not a well-formed one."""
+    try:
+        info = json.loads(payload)
+    except ValueError:
+        return None
+    if not isinstance(info, dict):
+        return None
+    done, total = info.get("built"), info.get("of")
+    if not isinstance(done, int) or not isinstance(total, int) or not 0 <= done <= total or total < 1:
+        return None
+    return done, total
+
+
 class FleetError(ScdmpcError):
     """The fleet could not be brought up or the lab failed."""
 
@@ -143,16 +157,28 @@ class Fleet:
             self.failures.append(msg)
             self.say(f"warning: {msg}")
 
-    def wait_alive(self, session: Any, tokens: list[str], timeout_s: float, what: str) -> None:
-        """Block until every liveliness token in ``tokens`` is present (or a child dies, or timeout)."""
-        seen: set[str] = set()
+    def wait_alive(self, session: Any, tokens: list[str], timeout_s: float, what: str, startup: bool = False) -> None:
+        """Block until every liveliness token in ``tokens`` is present (or a child dies, or ``timeout_s`` passes).
+
+        startup: the agents tell how many of their solvers they have built (their startup keys); each such report
+        restarts the timeout, shows progress and tells the lab to keep waiting for the start, so a slow start-up
+        that progresses is waited for and one that hangs is not."""
         missing = set(tokens)
+        built: dict[str, tuple[int, int]] = {}
+        shown = Progress(what, not self.quiet and startup, unit="solver")
+        last_wait = 0.0
 
         def on_token(sample: Any) -> None:
             with contextlib.suppress(queue.Full):
                 self.events.put_nowait(("alive", str(sample.key_expr), str(sample.kind)))
 
-        sub = session.liveliness().declare_subscriber(self.keys.all_alive(), on_token, history=True)
+        def on_startup(sample: Any) -> None:
+            with contextlib.suppress(queue.Full):
+                self.events.put_nowait(("startup", str(sample.key_expr), sample.payload.to_bytes()))
+
+        subs = [session.liveliness().declare_subscriber(self.keys.all_alive(), on_token, history=True)]
+        if startup:
+            subs.append(session.declare_subscriber(self.keys.all_startup(), on_startup))
         try:
             deadline = time.monotonic() + timeout_s
             while missing:
@@ -161,19 +187,25 @@ class Fleet:
                     if name in self.reported_exits and name != "lab":
                         raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
                 if time.monotonic() > deadline:
-                    hint = ("; agents build their solvers first (an 8-vehicle fleet took 65 s here, interpreted): wait longer "
-                            "with --set lab.ready_timeout_s=S, or compile them once with scdmpc build-solvers") \
-                        if what == "agents" else ""
-                    raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s{hint}")
+                    raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s"
+                                     f"{' without progress' if built else ''}")
                 try:
-                    kind, key, sample_kind = self.events.get(timeout=0.05)
+                    kind, key, data = self.events.get(timeout=0.05)
                 except queue.Empty:
                     continue
-                if kind == "alive" and "PUT" in sample_kind:
-                    seen.add(key)
+                if kind == "alive" and "PUT" in data:
                     missing.discard(key)
+                elif kind == "startup" and (report := _startup_report(data)) is not None:
+                    built[key] = report
+                    deadline = time.monotonic() + timeout_s
+                    shown(sum(b for b, _ in built.values()), max(t for _, t in built.values()) * len(tokens))
+                    if time.monotonic() - last_wait > 1.0:  # the lab gives up waiting for its start otherwise
+                        last_wait = time.monotonic()
+                        session.put(self.keys.control(), b"wait")
         finally:
-            sub.undeclare()
+            shown.close()
+            for sub in subs:
+                sub.undeclare()
 
     def shutdown(self) -> dict[str, int | None]:
         """Stop every process: SIGTERM, wait, SIGKILL. Returns exit statuses."""
@@ -216,7 +248,7 @@ class Fleet:
                 self.start_live_view(session)
             names = self.start_agents()
             tokens = [keys.agent_alive(node) for node in controller_nodes(spec.controller, spec.scenario.n)]
-            self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents")
+            self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents", startup=True)
             self.startup_s["agents"] = round(time.monotonic() - t0, 2)
             self.say(f"{len(names)} agent process(es) up after {self.startup_s['agents']:.1f} s; starting")
             if on_started is not None:

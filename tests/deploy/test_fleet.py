@@ -23,9 +23,9 @@ from common.keys import Keys
 from common.messages import VehicleStates
 from common.runspec import RunSpec
 from common.scenario import formation
-from common.transport import open_session, reliable_put, session_config
+from common.transport import free_tcp_port, open_session, reliable_put, session_config
 from deploy.cli import main as cli_main
-from deploy.fleet.launch import run_fleet
+from deploy.fleet.launch import Fleet, FleetError, run_fleet
 from deploy.inprocess import simulate
 from deploy.logs.reader import read_log
 
@@ -404,3 +404,46 @@ def test_a_malformed_progress_message_is_ignored_not_a_crash(payload):
 
     assert _progress_report(payload) is None
     assert _progress_report({"step": 3, "total": 0, "lost": [1]}) == (3, 1, [1])
+
+
+def _fake_agent(keys: Keys, port: int, reports: int, gap_s: float, up: bool, stop: threading.Event) -> None:
+    """An agent that reports ``reports`` built solvers ``gap_s`` apart, then (``up``) declares its token."""
+    with open_session(session_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as s:
+        for i in range(reports):
+            if stop.wait(gap_s):
+                return
+            s.put(keys.startup(0), json.dumps({"built": i + 1, "of": reports}).encode())
+        token = s.liveliness().declare_token(keys.agent_alive(0)) if up else None
+        stop.wait(10.0)
+        if token is not None:
+            token.undeclare()
+
+
+@pytest.mark.parametrize("up", [True, False])
+def test_the_launcher_waits_for_agents_that_build_their_solvers_but_not_for_one_that_hangs(tmp_path, up):
+    cfg = build_config({}, [])
+    port = free_tcp_port()
+    spec = RunSpec("startup", f"tcp/127.0.0.1:{port}", "scdmpc", cfg, formation(1, 1, cfg), tmp_path)
+    fleet = Fleet(spec, tmp_path, quiet=True)
+    stop = threading.Event()
+    timeout_s, gap_s, reports = 1.0, 0.4, 8  # 3.2 s of start-up in all, > the timeout, a report every 0.4 s
+    with open_session(session_config("router", listen=[f"tcp/127.0.0.1:{port}"])) as router:
+        agent = threading.Thread(target=_fake_agent, args=(fleet.keys, port, reports, gap_s, up, stop))
+        controls: list[bytes] = []
+        sub = router.declare_subscriber(fleet.keys.control(), lambda s: controls.append(s.payload.to_bytes()))
+        agent.start()
+        t0 = time.monotonic()
+        try:
+            if up:
+                fleet.wait_alive(router, [fleet.keys.agent_alive(0)], timeout_s, "agents", startup=True)
+                assert time.monotonic() - t0 > reports * gap_s > timeout_s
+                assert b"wait" in controls  # the lab is told to keep waiting for its start
+            else:  # the reports end and no token comes: the timeout counts from the last report
+                with pytest.raises(FleetError, match="still waiting for .* after 1 s without progress"):
+                    fleet.wait_alive(router, [fleet.keys.agent_alive(0)], timeout_s, "agents", startup=True)
+                assert reports * gap_s + timeout_s - 0.3 < time.monotonic() - t0 < reports * gap_s + timeout_s + 3.0
+        finally:
+            stop.set()
+            agent.join()
+            sub.undeclare()
+    fleet.shutdown()
