@@ -188,7 +188,8 @@ class Fleet:
                         raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
                 if time.monotonic() > deadline:
                     raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s"
-                                     f"{' without progress' if built else ''}")
+                                     f"{' without progress' if built else ''} (logs in {self.logs}; "
+                                     f"--set lab.ready_timeout_s=S waits longer)")
                 try:
                     kind, key, data = self.events.get(timeout=0.05)
                 except queue.Empty:
