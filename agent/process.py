@@ -150,6 +150,8 @@ class AgentShell:
         status = self.core.status()
         try:
             msg = codec.decode(payload, VehicleStates)
+            if msg.step <= status.step and msg.sender == "lab":
+                return  # a copy (lab.wifi_copies), or overtaken by a newer state list (jitter)
             problem = sanity.states_problem(msg, status.step, self.limits)
             if problem:
                 raise CodecError(problem)
@@ -240,7 +242,9 @@ class AgentShell:
         if result is None or self._sent:
             return
         for cmd in result.commands:
-            self.pub_cmd[cmd.vehicle_id].put(codec.encode(cmd), attachment=stamp_now())
+            payload = codec.encode(cmd)
+            for _ in range(self.cfg.lab.wifi_copies):  # each copy on its own over the WiFi; the plant takes the first
+                self.pub_cmd[cmd.vehicle_id].put(payload, attachment=stamp_now())
         elapsed = time.time_ns() - self._recv_ns  # from receiving the state to sending the command
         metrics = replace(result.metrics, computation_time_ns=int(elapsed))
         self.pub_metrics.put(codec.encode(metrics), attachment=stamp_now())

@@ -291,6 +291,9 @@ class LabConfig:
                                lo=0.01, hi=600.0)
     untimed_first_step: bool = _f(True, "-", "real time (and in-process modelled timing): start the clock once every "
                                   "agent has answered step 0")
+    wifi_copies: int = _f(2, "1", "every state list (the lab) and every command (the agents) is sent this many times over "
+                          "its WiFi link, each copy delayed and lost on its own; the receiver takes the first (a lost "
+                          "copy costs nothing while another arrives)", lo=1, hi=5)
     inbox_capacity: int = _f(20000, "messages", "the lab's inbox; samples beyond it are dropped and counted (inbox_full)",
                              lo=100, hi=10_000_000)
     agent_inbox_capacity: int = _f(5000, "messages", "each agent process's inbox; samples beyond it are dropped and counted",

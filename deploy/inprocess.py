@@ -133,7 +133,7 @@ class TimedBus:
         """The lab sends the step's state list (over each controller's WiFi link); ``timed``: with deadlines."""
         self.timed = timed
         payload = codec.encode(states_msg)
-        for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns):
+        for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns, self.cfg.lab.wifi_copies):
             if isinstance(d, Delivery):
                 self._push(d.due_ns, "state", self.index[d.dst], d)
                 if not timed:
@@ -233,9 +233,11 @@ class TimedBus:
         self.step_compute_ms[step] = max(self.step_compute_ms.get(step, 0.0), self.compute_ns[k] * 1e-6)
         self.core.add_metrics(c.node, r.metrics)
         for cmd in r.commands:
-            d = self.relay.command(cmd, codec.encode(cmd), done, done)
-            if isinstance(d, Delivery):
-                self._push(d.due_ns, "command", -1, d)
+            payload = codec.encode(cmd)
+            for _ in range(self.cfg.lab.wifi_copies):  # each copy on its own; the plant takes the first
+                d = self.relay.command(cmd, payload, done, done)
+                if isinstance(d, Delivery):
+                    self._push(d.due_ns, "command", -1, d)
 
 
 def build_controllers(kind: str, scenario: Scenario, cfg: Config,

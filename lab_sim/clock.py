@@ -50,7 +50,7 @@ def publish_states(lab: Any, step: int) -> None:
     payload = codec.encode(lab.core.begin_step(step))
     now = time.time_ns()
     lab.recorder.write(lab.keys.truth(), codec.encode(lab.core.truth), link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
-    lab.schedule(lab.relay.state_list(lab.core.state_targets(), payload, now), now)
+    lab.schedule(lab.relay.state_list(lab.core.state_targets(), payload, now, lab.cfg.lab.wifi_copies), now)
 
 
 def run_simulated(lab: Any) -> None:

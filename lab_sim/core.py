@@ -94,9 +94,10 @@ class Relay:
             return Dropped(link, src, dst, payload, sent_ns, cause)
         return cls(link, src, dst, payload, sent_ns, max(sent_ns + delay, now_ns), **extra)
 
-    def state_list(self, targets: list[Node], payload: bytes, now_ns: int) -> list[Delivery | Dropped]:
-        """The step's state list to every target agent, over its WiFi link."""
-        return [self._send(StateDelivery, wifi_link(who), LAB, who, payload, now_ns, now_ns, "wifi") for who in targets]
+    def state_list(self, targets: list[Node], payload: bytes, now_ns: int, copies: int = 1) -> list[Delivery | Dropped]:
+        """The step's state list to every target agent, over its WiFi link, ``copies`` times (``lab.wifi_copies``)."""
+        return [self._send(StateDelivery, wifi_link(who), LAB, who, payload, now_ns, now_ns, "wifi") for who in targets
+                for _ in range(copies)]
 
     def fabric(self, src: int, vehicle_ids: list[int], n: int, payload: bytes, sent_ns: int,
                now_ns: int) -> list[Delivery | Dropped]:

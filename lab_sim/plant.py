@@ -86,8 +86,8 @@ class Plant:
         if not 0 <= j < self.n or self.lost[j] or command.inputs.ndim != 2 or command.inputs.shape[1] != 2 or command.dt_ns <= 0:
             return False
         old = self.commands[j]
-        if old is not None and command.step < old.step:
-            return False  # late command of an older step: the newer one stays
+        if old is not None and command.step <= old.step:
+            return False  # a copy (lab.wifi_copies), or a late command of an older step: the one in force stays
         if now_ns > command.start_time_ns + command.dt_ns:
             return False  # after its first period: the vehicle stays on the plan it follows
         self.commands[j] = command

@@ -232,6 +232,8 @@ class _Rerun:
             if kind == "state":
                 if msg.step >= self.hi:
                     break
+                if msg.step <= self.current:
+                    continue  # a copy (lab.wifi_copies) or overtaken: the agent shell drops it too
                 d = self.state_list(msg)
                 if d:
                     return d

@@ -246,3 +246,16 @@ def test_relay_never_delivers_before_the_message_arrived_and_loses_by_probabilit
     assert lossy.stats.dropped["wifi"] == 1 and lossy.stats.dropped["eth"] == 1
     dropped = lossy.unmatched(d)
     assert dropped.cause == "unmatched" and lossy.stats.dropped["unmatched"] == 1
+
+
+def test_a_state_list_goes_out_in_copies_each_delayed_and_lost_on_its_own():
+    relay = _relay(["network.wifi.loss=0.5", "network.wifi.delay_ms=10", "network.wifi.jitter_ms=3"])
+    targets = [Node.agent(0), Node.agent(1)]
+    both_lost, trials, dues = 0, 4000, set()
+    for _ in range(trials):
+        out = relay.state_list(targets, b"s", now_ns=0, copies=2)
+        assert [d.dst for d in out] == [targets[0], targets[0], targets[1], targets[1]]
+        both_lost += all(isinstance(d, Dropped) for d in out[:2])
+        dues.update(d.due_ns for d in out if isinstance(d, StateDelivery))
+    assert abs(both_lost / trials - 0.25) < 0.03  # lost for its receiver only when both copies are
+    assert len(dues) > trials  # each copy draws its own delay

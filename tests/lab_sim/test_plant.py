@@ -58,3 +58,11 @@ def test_following_says_which_command_each_vehicle_follows():
     assert list(plant.following(DT)) == [4, 2, -1]
     assert list(plant.following(3 * DT)) == [4, -1, -1]
     assert list(plant.following(int(1.5e9))) == [-1, -1, -1]  # after the 1 s command timeout: braking by itself
+
+
+def test_a_copy_of_the_command_in_force_is_refused_and_the_first_copy_stays_in_force():
+    plant = _plant()
+    first = Command(sender=0, step=3, vehicle_id=0, start_time_ns=0, dt_ns=DT, inputs=np.tile([0.5, 0.0], (15, 1)))
+    assert plant.apply(first, 10_000_000)
+    assert not plant.apply(first, 30_000_000)  # the second copy (lab.wifi_copies): nothing changes
+    assert plant.received_ns[0] == 10_000_000 and plant.commands[0] is first
