@@ -515,7 +515,7 @@ class CommittedAgent(SingleVehicleAgent):
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
         fronts = self._front_distances(members, mine, slots, ocp) if ocp.front_m else None
-        res = ocp.solve(start, refs, self._weights(members), hard, mine, hard=len(hard),
+        res = ocp.solve(start, refs, self._weights(members), hard, mine,
                         tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                         obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
                         first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
