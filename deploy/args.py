@@ -1,9 +1,14 @@
-"""Argument types shared by the subcommands (each error is one line saying what was expected)."""
+"""Argument types shared by the subcommands (each error is one line saying what was expected), and how a
+subcommand is stopped."""
 
 from __future__ import annotations
 
 import argparse
-from typing import NoReturn
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from typing import Any, NoReturn
 
 EXIT_OK, EXIT_NOT_REACHED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -13,6 +18,25 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _raise_interrupt(*_: Any) -> None:
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within it, SIGTERM raises KeyboardInterrupt as Ctrl-C does (in the main thread; elsewhere nothing changes), so
+    that a terminated command stops its processes and writes what it has, as an interrupted one does; the previous
+    handler is restored on exit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def positive_int(text: str) -> int:

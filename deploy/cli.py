@@ -26,6 +26,7 @@ from deploy.args import (
     integer,
     positive_int,
     seconds,
+    sigterm_as_interrupt,
 )
 from deploy.progress import Progress
 from deploy.solvers import add_parser as add_build_solvers_parser
@@ -306,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # usage errors (status 2) and --help (status 0)
         return int(exc.code or 0)
     try:
-        return int(args.func(args))
+        with sigterm_as_interrupt():  # terminated: stop the processes started and write what is there, as on Ctrl-C
+            return int(args.func(args))
     except ConfigError as exc:
         print(f"scdmpc {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -21,7 +21,6 @@ import shlex
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ from common.nodes import CENTRAL, LAB, Node, controller_nodes
 from common.runspec import RunSpec, claim_run_dir, process_input_line
 from common.scenario import Scenario
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put
+from deploy.args import sigterm_as_interrupt
 from deploy.fleet.hosts import LAB_HOST, Inventory
 from deploy.progress import Progress
 
@@ -361,10 +361,6 @@ def launch_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _raise_interrupt(*_: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def parse_port(text: str) -> int:
     """A TCP port 0..65535 (0: any free port)."""
     try:
@@ -445,12 +441,9 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     progress = Progress("fleet", not quiet)
     interrupted = False
     error: str | None = None
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    old_handler = signal.getsignal(signal.SIGTERM) if in_main_thread else None
-    if in_main_thread:
-        signal.signal(signal.SIGTERM, _raise_interrupt)  # a terminated launcher still stops its fleet
     try:
-        fleet.run(timeout_s, progress, kills or [], on_started)
+        with sigterm_as_interrupt():  # a terminated launcher still stops its fleet
+            fleet.run(timeout_s, progress, kills or [], on_started)
     except KeyboardInterrupt:
         interrupted = True
         error = "interrupted"
@@ -459,8 +452,6 @@ def run_fleet(cfg: Config, scenario: Scenario, controller: str, out: Path, timeo
     finally:
         progress.close()
         statuses = fleet.shutdown()
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, old_handler)
     lab_summary_path = out / "lab_summary.json"
     if not lab_summary_path.exists():
         raise FleetError(error or f"the lab wrote no summary; see {out / 'logs' / 'lab.log'}")

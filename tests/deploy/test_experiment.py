@@ -95,3 +95,49 @@ def test_a_fleet_delay_sweep_keeps_each_runs_log(tmp_path, capsys):
         assert r["network_config.wifi.delay_ms"] == r["wifi_delay_ms"]
     assert float(rows[1]["network.wifi_delay_ms.p50"]) >= 19.0
     assert (out / "fig_delay_sweep.png").is_file()
+
+
+def _children_of_sweep(out) -> list[int]:
+    """Pids of the processes whose command line names the sweep's run directories (its runs)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    if str(out / "runs").encode() in f.read():
+                        pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
+def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path):
+    """SIGTERM (a scheduler's cancel, ``kill``) does what Ctrl-C does: the running runs are stopped, none is left
+    behind, the table of the finished ones is written, exit status 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "experiment", "--controllers", "scdmpc",
+                             "--vehicles", "4", "--seeds", "1-3", "--duration", "120", "--jobs", "1",
+                             "--set", "sim.stop_at_formation=false", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not _children_of_sweep(out) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        children = _children_of_sweep(out)
+        assert children, "the sweep started no run"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 130
+        assert "interrupted" in proc.stderr.read()  # type: ignore[union-attr]
+        assert _children_of_sweep(out) == []
+        assert (out / "results.csv").is_file() and (out / "table.md").is_file()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in _children_of_sweep(out):
+            os.kill(pid, signal.SIGKILL)
