@@ -49,8 +49,9 @@ class CentralController:
         self.result = self._solve_step(states_msg)
         return []
 
-    def receive(self, msg: PlanMessage) -> None:
+    def receive(self, msg: PlanMessage) -> list[PlanMessage]:
         """CMPC has no neighbours: protocol messages are ignored."""
+        return []
 
     def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
         return []

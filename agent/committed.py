@@ -70,7 +70,15 @@ from agent.ocp import FAR_AWAY_M, MultiVehicleOcp
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
 from common.geometry import min_distances_between_samples
-from common.messages import PHASE_CLUSTER, PHASE_COMMIT, AgentMetrics, PlanMessage, VehicleStates
+from common.messages import (
+    PHASE_CLUSTER,
+    PHASE_COMMIT,
+    PHASE_RESEND,
+    PHASE_RESENT,
+    AgentMetrics,
+    PlanMessage,
+    VehicleStates,
+)
 from common.model import SPEED, STEER, YAW
 from common.scenario import ReferencePath
 
@@ -228,6 +236,7 @@ class CommittedAgent(SingleVehicleAgent):
         self._plans: dict[int, dict[int, np.ndarray]] = {}
         self._turns: dict[int, dict[int, int]] = {}  # vehicle -> {step: the turns_until its commit reported}
         self._early: dict[int, list[PlanMessage]] = {}
+        self._resent: set[tuple[int, int]] = set()  # (requester, step) of the commits of mine sent again
 
     # -- the Controller interface -----------------------------------------------------------
     def neighbours_at(self, states_msg: VehicleStates) -> tuple[int, ...]:
@@ -250,31 +259,37 @@ class CommittedAgent(SingleVehicleAgent):
             self.receive(msg)
         self._early = {k: v for k, v in self._early.items() if k > self.s.step}
         self.s.compute_ns += time.perf_counter_ns() - t0
-        return self.advance()
+        return self._requests() + self.advance()
 
-    def receive(self, msg: PlanMessage) -> None:
-        """Keep a commit or the leader's plans (any order); messages of later steps wait for their step."""
+    def receive(self, msg: PlanMessage) -> list[PlanMessage]:
+        """Keep a commit (or one sent again) or the leader's plans (any order); messages of later steps wait for
+        their step. A request for a commit of mine is answered at once: returns the answer."""
         s = self.s
-        if msg.sender == self.id or msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER):
-            return
-        if s is not None and (msg.step < s.step - self.n_p or (msg.step < s.step and msg.phase != PHASE_COMMIT)):
-            return  # too old (an earlier step's commit can still be the plan a vehicle follows)
+        if msg.sender == self.id:
+            return []
+        if msg.phase == PHASE_RESEND:
+            return self._resend(msg)
+        if msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER, PHASE_RESENT):
+            return []
+        if s is not None and (msg.step < s.step - self.n_p or (msg.step < s.step and msg.phase == PHASE_CLUSTER)):
+            return []  # too old (an earlier step's commit can still be the plan a vehicle follows)
         if s is None or msg.step > s.step:
             self._early.setdefault(msg.step, []).append(msg)
         if msg.phase == PHASE_CLUSTER:
             if s is not None and msg.step == s.step and self.id in msg.vehicle_ids.tolist() \
                     and len(msg.plans) == len(msg.vehicle_ids):
                 s.plans_msg = msg
-            return
+            return []
         if len(msg.plans) != 1:
-            return
+            return []
         self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float), msg.turns_until)
         if s is None:
-            return
-        if msg.step == s.step:
+            return []
+        if msg.step == s.step and msg.phase == PHASE_COMMIT:
             s.inbox[msg.sender] = msg
         elif msg.sender in s.missing and self.result is None:
-            self._classify()  # a late commit of an earlier step: now I may know the plan it follows
+            self._classify()  # a late (or resent) commit of an earlier step: now I may know the plan it follows
+        return []
 
     def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
         """Plan (leader) or take the leader's plans (member) as soon as what is needed is there."""
@@ -336,6 +351,31 @@ class CommittedAgent(SingleVehicleAgent):
         for old in [k for k in plans if k < step - self.n_p]:
             del plans[old]
             turns.pop(old, None)
+
+    def _requests(self) -> list[PlanMessage]:
+        """Ask every vehicle whose commit of the previous step I miss to send it again (``PHASE_RESEND``, in
+        ``controller.committed_copies`` copies): a lost commit then costs one Ethernet round trip, not the wait
+        until the deadline. (A late commit comes anyway; its sender has nothing to answer before it commits.) The
+        commit of an older command that a vehicle still follows is not asked for: it is waited for."""
+        s = self.s
+        ask = [q for q in s.missing if s.command_steps.get(q, s.step - 1) == s.step - 1]
+        return [PlanMessage(sender=self.id, step=s.step - 1, outer=0, round=0, phase=PHASE_RESEND,
+                            vehicle_ids=np.array(sorted((self.id, q)), dtype=np.int64),
+                            plans=np.zeros((0, self.n_p + 1, 5)), final=True)
+                for q in ask for _ in range(self.cfg.controller.committed_copies)]
+
+    def _resend(self, msg: PlanMessage) -> list[PlanMessage]:
+        """Answer a request for my commit of ``msg.step`` (``PHASE_RESENT``, to the requester, in copies): once per
+        requester and step (the request comes in copies too), and only a commit I made."""
+        plan = self._plans.get(self.id, {}).get(msg.step)
+        asked = (msg.sender, msg.step)
+        if plan is None or self.id not in msg.vehicle_ids.tolist() or asked in self._resent:
+            return []
+        self._resent = {a for a in self._resent if a[1] > msg.step - self.n_p} | {asked}
+        answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
+                             vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
+                             plans=plan[None].copy(), final=True, turns_until=self._turns[self.id][msg.step])
+        return [answer] * self.cfg.controller.committed_copies
 
     def _waiting_for(self) -> tuple[int, ...]:
         s = self.s

@@ -202,7 +202,7 @@ class AgentShell:
                 raise CodecError(f"plans of shape {msg.plans.shape} for {len(msg.vehicle_ids)} vehicles")
         except CodecError as exc:
             return self._refused(key, str(exc))
-        self.core.receive(msg)
+        self._publish(self.core.receive(msg))  # an answer (a commit asked for again) goes out at once
         status = self.core.status()
         # a late message of the previous step can be what the step waits for (committed variant)
         if not status.decided and msg.step in (status.step, status.step - 1):

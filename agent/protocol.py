@@ -293,18 +293,19 @@ class ScdmpcAgent(SingleVehicleAgent):
             return out
         return out + self.advance()
 
-    def receive(self, msg: PlanMessage) -> None:
-        """Buffer a neighbour's message (any round, any order); messages of other steps are ignored."""
+    def receive(self, msg: PlanMessage) -> list[PlanMessage]:
+        """Buffer a neighbour's message (any round, any order); messages of other steps are ignored. Nothing is
+        answered at once."""
         s = self.s
         if msg.step < self.step or (s is not None and msg.step == s.step and msg.sender not in s.neighbours):
-            return
+            return []
         if msg.phase == PHASE_ABORT:
             self._aborts.add(msg.step)
-            return
-        if s is None or msg.step > s.step:
+        elif s is None or msg.step > s.step:
             self._early.setdefault(msg.step, []).append(msg)
-            return
-        s.inbox.setdefault((msg.outer, msg.phase), {})[(msg.sender, msg.round)] = msg
+        else:
+            s.inbox.setdefault((msg.outer, msg.phase), {})[(msg.sender, msg.round)] = msg
+        return []
 
     def advance(self, now_ns: int | None = None) -> list[PlanMessage]:
         """Do everything the received messages allow; returns the messages to send now."""

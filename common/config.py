@@ -101,8 +101,8 @@ class ControllerConfig:
     committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss (a message waited for in vain), the "
                                     "agent's conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
-    committed_copies: int = _f(2, "1", "committed: every commit and cluster message is sent this many times (a lost "
-                               "copy costs nothing while another arrives)", lo=1, hi=5)
+    committed_copies: int = _f(2, "1", "committed: every commit, cluster message, request for a lost commit and answer "
+                               "to it is sent this many times (a lost copy costs nothing while another arrives)", lo=1, hi=5)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
     committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",
@@ -291,7 +291,7 @@ class LabConfig:
                                lo=0.01, hi=600.0)
     untimed_first_step: bool = _f(True, "-", "real time (and in-process modelled timing): start the clock once every "
                                   "agent has answered step 0")
-    wifi_copies: int = _f(2, "1", "every state list (the lab) and every command (the agents) is sent this many times over "
+    wifi_copies: int = _f(3, "1", "every state list (the lab) and every command (the agents) is sent this many times over "
                           "its WiFi link, each copy delayed and lost on its own; the receiver takes the first (a lost "
                           "copy costs nothing while another arrives)", lo=1, hi=5)
     inbox_capacity: int = _f(20000, "messages", "the lab's inbox; samples beyond it are dropped and counted (inbox_full)",

@@ -18,6 +18,9 @@ PHASE_DECISION = 1
 PHASE_ABORT = 2  # the sender gave up this step; receivers fall back too
 PHASE_CLUSTER = 4  # committed variant: a cluster leader's plans (aligned with vehicle_ids, its members) for this step
 PHASE_COMMIT = 3  # committed variant: the plan the sender applies this step (plans[0]); round: its depth in the priority order
+PHASE_RESEND = 5  # committed variant: the sender did not get the other vehicle of vehicle_ids' commit of ``step``; no plans
+PHASE_RESENT = 6  # committed variant: a commit of ``step`` sent again, to the agent that asked for it (PHASE_RESEND)
+RESEND_PHASES = (PHASE_RESEND, PHASE_RESENT)  # a request for a lost commit and its answer: not part of a step's rounds
 
 
 def _all_controlled() -> np.ndarray:
@@ -66,7 +69,8 @@ class PlanMessage:
 
     vehicle_ids: V_sender (sorted); the message is for every agent of it but the sender.
     plans: (M, N_p + 1, 5) predicted states (empty in the decision phase, the sender's own plan only
-    in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT or PHASE_COMMIT; final: the
+    in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT, PHASE_COMMIT, PHASE_CLUSTER, PHASE_RESEND
+    or PHASE_RESENT; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen (committed variant: the plan is a kept committed one).

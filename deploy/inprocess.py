@@ -65,18 +65,20 @@ class InProcessBus:
         self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
-    def _deliver(self, queue: list[tuple[int, bytes]]) -> dict[int, int]:
-        """Deliver every queued message to its recipients; returns controller -> latest arrival stamp."""
+    def _deliver(self, queue: list[tuple[int, bytes]]) -> tuple[dict[int, int], list[tuple[int, bytes]]]:
+        """Deliver every queued message to its recipients; returns controller -> latest arrival stamp, and the
+        answers the recipients sent at once (stamped with the arrival)."""
         arrival: dict[int, int] = {}
+        answers: list[tuple[int, bytes]] = []
         for stamp, raw in queue:
             msg = codec.decode(raw, PlanMessage)
             self.messages += 1
             for dst in msg.vehicle_ids.tolist():
                 k = self.by_vehicle.get(dst)
                 if dst != msg.sender and k is not None:
-                    self.controllers[k].receive(msg)
+                    answers += [(stamp, codec.encode(m)) for m in self.controllers[k].receive(msg)]
                     arrival[k] = max(arrival.get(k, 0), stamp)
-        return arrival
+        return arrival, answers
 
     def run_step(self, states_msg: VehicleStates) -> tuple[list[StepResult], list[float]]:
         """Run one protocol step to completion; returns results and per-controller virtual times [ms]."""
@@ -92,8 +94,8 @@ class InProcessBus:
             if not queue:
                 waiting = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
                 raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {waiting}")
-            batch, queue = queue, []
-            arrival = self._deliver(batch)
+            batch = queue
+            arrival, queue = self._deliver(batch)
             for k in sorted(arrival):
                 c = self.controllers[k]
                 if c.result is not None:
@@ -103,7 +105,8 @@ class InProcessBus:
                 out = c.advance()
                 clock[k] += time.perf_counter_ns() - t0
                 queue += [(clock[k], codec.encode(m)) for m in out]
-        self._deliver(queue)  # the last round's messages (e.g. commits the next step needs)
+        while queue:  # the last round's messages (e.g. commits the next step needs), and what they are answered
+            _, queue = self._deliver(queue)
         return [c.result for c in self.controllers], [t * 1e-6 for t in clock]  # type: ignore[misc]
 
 
@@ -175,10 +178,11 @@ class TimedBus:
                 self._push(deadline, "tick", k, msg.step)
         elif kind == "plan":
             self.relay.delivered(item, due)
-            c.receive(codec.decode(item.payload, PlanMessage))
-            if status.decided:
+            out += c.receive(codec.decode(item.payload, PlanMessage))  # an answer (a commit asked for again)
+            if not status.decided:
+                out += c.advance(start)
+            elif not out:
                 return  # kept for later steps; nothing to do now
-            out += c.advance(start)
         else:  # the deadline of step ``item``
             if status.decided or status.step != item:
                 return

@@ -25,7 +25,7 @@ import numpy as np
 from agent.controller import Controller
 from agent.factory import make_controller
 from common.errors import ConfigError
-from common.messages import PHASE_ABORT, PHASE_COMMIT, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import PHASE_ABORT, PHASE_COMMIT, RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
 from deploy.logs.reader import LogError, RunLog, open_run_log
 
@@ -108,8 +108,8 @@ def recorded_io(log: RunLog, node: Node) -> tuple[list[tuple[int, str, Any]], di
 
 
 def _add_output(outputs: dict[int, StepOutputs], msg: PlanMessage, m: Any, seen: set[bytes]) -> None:
-    if m.data in seen:  # the same message relayed to several neighbours
-        return
+    if m.data in seen or msg.phase in RESEND_PHASES:  # the same message relayed to several neighbours; an answer
+        return  # to a request (the network's doing, not the step's) or a request (its step is the one asked about)
     seen.add(m.data)
     out = outputs.setdefault(msg.step, StepOutputs())
     key = (msg.outer, msg.phase, msg.round)
@@ -171,7 +171,7 @@ class _Rerun:
         """Keep what the controller sent in the current step, and its result once there."""
         box = self.ours.setdefault(self.current, StepOutputs())
         for m in out:
-            if len(m.vehicle_ids) > 1:  # a message for nobody is not relayed, so not in the log
+            if len(m.vehicle_ids) > 1 and m.phase not in RESEND_PHASES:  # a message for nobody is not relayed
                 box.messages[(m.outer, m.phase, m.round)] = m
         result = self.ctrl.result
         if result is not None and box.metrics is None:
@@ -238,8 +238,9 @@ class _Rerun:
                 if d:
                     return d
             else:
-                self.ctrl.receive(msg)
-                if self.ctrl.result is None and msg.step == self.current:
+                self.ctrl.receive(msg)  # its answers (commits sent again) are not compared: see _add_output
+                # as the shell: a late (or resent) commit of the previous step can be what the step waits for
+                if self.ctrl.result is None and msg.step in (self.current, self.current - 1):
                     self.collect(self.ctrl.advance())
         self.wall_events()
         return self.check(self.current) if 0 <= self.current < self.hi else None

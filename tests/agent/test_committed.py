@@ -191,55 +191,106 @@ def _two_agents(cfg):
     return sc, [CommittedAgent(i, sc.paths(cfg), cfg, bank) for i in range(2)]
 
 
-def test_a_late_commit_of_the_previous_step_is_waited_for_and_used_and_an_early_one_kept_apart():
-    """Out of order, as on a delayed network: agent 1 gets state list 1 before agent 0's commit of step 0,
-    and agent 0's step-1 messages before that commit too. It must wait, then decide as in order."""
+def _after_step_zero(deliver_commit: bool):
+    """Two agents of the corridor through step 0 (agent 0 gets agent 1's messages; agent 1 gets agent 0's only if
+    ``deliver_commit``); returns the agents, agent 0's step-0 messages and the state list of step 1."""
+    sc, (a0, a1) = _two_agents(CFG)
+    core = LabCore(CFG, sc, "scdmpc")
+    for a in (a0, a1):
+        core.agent_up(a.node)
+    s0 = core.begin_step(0)
+    m0, m1 = _relay(a0.begin_step(s0)), _relay(a1.begin_step(s0))
+    for m in m1:
+        a0.receive(m)
+    for m in m0 if deliver_commit else []:
+        a1.receive(m)
+    for a in (a0, a1):
+        core.apply_command(a.result.command, s0.sim_time_ns)
+        core.add_metrics(a.node, a.result.metrics)
+    core.finish_step(core.advance_plant(), step_compute_ms=0.0)
+    return a0, a1, m0, core.begin_step(1)
+
+
+def _relay(msgs):
+    """Messages as they arrive: encoded and decoded."""
     from common.codec import decode, encode
     from common.messages import PlanMessage
 
-    def relay(msgs):
-        return [decode(encode(m), PlanMessage) for m in msgs]
+    return [decode(encode(m), PlanMessage) for m in msgs]
 
+
+def _decided(a0, a1, out1) -> tuple:
+    """Agent 0 gets agent 1's step-1 messages and decides; both decided: their plans and agent 1's status."""
+    for m in out1:
+        a0.receive(m)
+    a0.advance()
+    assert a0.result is not None and a1.result is not None
+    return a0.result.plans[0], a1.result.plans[1], a1.result.metrics.status
+
+
+def _assert_same(got: tuple, in_order: tuple) -> None:
+    assert got[2] == in_order[2] == "ok"
+    for k in (0, 1):
+        assert np.array_equal(got[k], in_order[k])
+
+
+def test_a_late_commit_of_the_previous_step_is_waited_for_and_used_and_an_early_one_kept_apart():
+    """Out of order, as on a delayed network: agent 1 gets state list 1 before agent 0's commit of step 0,
+    and agent 0's step-1 messages before that commit too. It must wait, then decide as in order."""
     decided = {}
     for order in ("in order", "late"):
-        sc, (a0, a1) = _two_agents(CFG)
-        core = LabCore(CFG, sc, "scdmpc")
-        for a in (a0, a1):
-            core.agent_up(a.node)
-        s0 = core.begin_step(0)
-        m0, m1 = relay(a0.begin_step(s0)), relay(a1.begin_step(s0))
-        for m in m1:
-            a0.receive(m)
-        for a in (a0, a1):
-            core.apply_command(a.result.command, s0.sim_time_ns)
-            core.add_metrics(a.node, a.result.metrics)
-        core.finish_step(core.advance_plant(), step_compute_ms=0.0)
-        s1 = core.begin_step(1)
-        if order == "in order":
-            for m in m0:
-                a1.receive(m)
-        out0 = relay(a0.begin_step(s1))
+        a0, a1, m0, s1 = _after_step_zero(order == "in order")
+        out0 = _relay(a0.begin_step(s1))
         if order == "late":
             for m in out0:  # the next step's messages first ...
                 a1.receive(m)
-            out1 = relay(a1.begin_step(s1))
+            out1 = _relay(a1.begin_step(s1))
             assert a1.result is None and 0 in a1.status().waiting_for  # ... it waits for the commit of step 0
             for m in m0:
                 a1.receive(m)
-            out1 += relay(a1.advance())
+            out1 += _relay(a1.advance())
         else:
-            out1 = relay(a1.begin_step(s1))
+            out1 = _relay(a1.begin_step(s1))
             for m in out0:
                 a1.receive(m)
-            out1 += relay(a1.advance())
-        for m in out1:
-            a0.receive(m)
-        a0.advance()
-        assert a0.result is not None and a1.result is not None, order
-        decided[order] = (a0.result.plans[0], a1.result.plans[1], a1.result.metrics.status)
-    assert decided["late"][2] == decided["in order"][2] == "ok"
-    for k in (0, 1):
-        assert np.array_equal(decided["late"][k], decided["in order"][k])
+            out1 += _relay(a1.advance())
+        decided[order] = _decided(a0, a1, out1)
+    _assert_same(decided["late"], decided["in order"])
+
+
+def test_a_lost_commit_of_the_previous_step_is_asked_for_again_and_its_answer_used_as_the_commit():
+    """Agent 1 lost agent 0's commit of step 0: at step 1 it asks agent 0 for it (PHASE_RESEND), agent 0 answers
+    once per request with the commit it made (PHASE_RESENT, in copies, to agent 1 only), and agent 1 decides as
+    if the commit had come. A request for a commit never made, or from someone else's step, is not answered."""
+    from dataclasses import replace
+
+    from common.messages import PHASE_RESEND, PHASE_RESENT
+
+    decided = {}
+    for order in ("in order", "resent"):
+        a0, a1, m0, s1 = _after_step_zero(order == "in order")
+        out0 = _relay(a0.begin_step(s1))
+        out1 = _relay(a1.begin_step(s1))
+        asks = [m for m in out1 if m.phase == PHASE_RESEND]
+        if order == "resent":
+            assert a1.result is None and a1.status().waiting_for == (0,)
+            assert len(asks) == CFG.controller.committed_copies
+            assert all(m.step == 0 and m.vehicle_ids.tolist() == [0, 1] and len(m.plans) == 0 for m in asks)
+            answers = _relay(a0.receive(asks[0]))
+            assert _relay(a0.receive(asks[1])) == [] and a0.receive(replace(asks[0], step=5)) == []
+            assert len(answers) == CFG.controller.committed_copies
+            assert all(m.phase == PHASE_RESENT and m.vehicle_ids.tolist() == [0, 1] for m in answers)
+            assert np.array_equal(answers[0].plans[0], m0[0].plans[0])
+            for m in answers:
+                assert a1.receive(m) == []
+            out1 += _relay(a1.advance())
+        else:
+            assert asks == []
+        for m in out0:
+            a1.receive(m)
+        out1 += _relay(a1.advance())
+        decided[order] = _decided(a0, a1, out1)
+    _assert_same(decided["resent"], decided["in order"])
 
 
 @pytest.mark.parametrize("family, n", [("swap", 4), ("crossing", 4)])
@@ -310,12 +361,13 @@ def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
     assert max(colour.values(), default=0) <= max((len(v) for v in adj.values()), default=0)  # at most degree + 1
 
 
-def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]], object]:
+def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]], object, list]:
     """Crossing 4 on the simulated time line (5 ms links, a compute node 5 times as fast as this machine, so
     that no solve misses a deadline by itself); ``drop`` = (kind, step, phase, receiver): that one message
-    is lost (every copy of it). Returns the summary, the statuses of every step and the dropped message."""
+    is lost (every copy of it). Returns the summary, the statuses of every step, the dropped message and the
+    commits sent again to the receiver (answers to its requests)."""
     from common import codec
-    from common.messages import PlanMessage
+    from common.messages import PHASE_RESENT, PlanMessage
     from lab_sim.core import CommandDelivery, Dropped, PlanDelivery, Relay, StateDelivery
 
     dropped = {}
@@ -325,6 +377,8 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
         real = Relay._send
 
         def send(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra):
+            if c is PlanDelivery and dst == Node.agent(receiver) and codec.decode(payload).phase == PHASE_RESENT:
+                dropped.setdefault("resent", []).append(codec.decode(payload))
             if c is cls and dst == Node.agent(receiver) and dropped.get("payload", payload) == payload:
                 msg = codec.decode(payload)
                 if msg.step == step and (phase is None or (isinstance(msg, PlanMessage) and msg.phase == phase)):
@@ -338,7 +392,7 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
                             "sim.compute_per_work_us=1"])
     summary = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc",
                        inspect=lambda k, cs: seen.__setitem__(k, {c.result.metrics.status for c in cs if c.result})).summary
-    return summary, seen, dropped.get("msg")
+    return summary, seen, dropped.get("msg"), dropped.get("resent", [])
 
 
 @pytest.mark.parametrize("drop", [("state", 0, None, 1), ("state", 8, None, 0), ("command", 8, None, 2),
@@ -347,17 +401,21 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
 def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop):
     from common.messages import PHASE_COMMIT
 
-    _, base, _ = _statuses(monkeypatch, None)
-    summary, seen, msg = _statuses(monkeypatch, drop)
+    _, base, _, _ = _statuses(monkeypatch, None)
+    summary, seen, msg, resent = _statuses(monkeypatch, drop)
     assert msg is not None  # the message existed and was dropped
-    k = msg.step + (1 if getattr(msg, "phase", None) == PHASE_COMMIT else 0)  # a commit is used in the next step
+    commit = getattr(msg, "phase", None) == PHASE_COMMIT
+    k = msg.step + (1 if commit else 0)  # a commit is used in the next step
     # a message waited for in vain ends in "deadline" in its step (and lets the component take turns for a
     # while); later steps differ from the run without the loss (the trajectories part), but nobody waits in
-    # vain again
+    # vain again. A lost commit is asked for again and costs nothing
     bad = {"deadline", "hold void"}
     hit = {step for step, st in seen.items() if st & bad} - {step for step, st in base.items() if st & bad}
     assert hit <= {k}, (hit, k)
-    if drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
+    if commit:  # not vacuous: the receiver asked for the commit, got it again and did not wait in vain
+        assert [m.step for m in resent] == [msg.step] * CFG.controller.committed_copies and hit == set()
+        assert np.array_equal(resent[0].plans, msg.plans)
+    elif drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
         assert hit == {k}
     assert summary["reached_formation"] and summary["collisions"] == 0
 

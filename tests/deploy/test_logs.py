@@ -98,6 +98,24 @@ def test_rerun_of_a_real_time_run(realtime_run):
         assert result.steps_compared > 10
 
 
+def test_rerun_reproduces_agents_that_asked_for_lost_commits_again(tmp_path_factory):
+    """30 % loss on the Ethernet: lost commits are asked for again and answered (both in the log); the rerun feeds
+    an agent the answers it got, leaves out the requests and answers it sent, and reproduces every agent."""
+    from common.messages import PHASE_RESEND, PHASE_RESENT, PlanMessage
+
+    out, summary = _fleet_run(tmp_path_factory, "lossy_fleet", 3, 1, ["network.eth.loss=0.3", "network.eth.delay_ms=2",
+                                                                     "sim.duration_s=4", "lab.step_timeout_s=0.5"])
+    assert summary["collisions"] == 0
+    _, msgs = read_log(out / "run.mcap")
+    phases = {m.message.phase for m in msgs if isinstance(m.message, PlanMessage) and m.link == "eth"}
+    assert {PHASE_RESEND, PHASE_RESENT} <= phases
+    log = open_run_log(out / "run.mcap")
+    for agent in range(3):
+        result = rerun(log, Node.agent(agent))
+        assert result.divergence is None, (agent, result.divergence)
+        assert result.steps_compared >= 15
+
+
 def _rewrite(src: Path, dst: Path, change) -> None:
     """Copy a log message by message; change(topic, data) may return new bytes for a message."""
     info, msgs = read_log(src, decode=False)
