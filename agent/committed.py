@@ -354,7 +354,7 @@ class CommittedAgent(SingleVehicleAgent):
 
     def _requests(self) -> list[PlanMessage]:
         """Ask every vehicle whose commit of the previous step I miss to send it again (``PHASE_RESEND``, in
-        ``controller.committed_copies`` copies): a lost commit then costs one Ethernet round trip, not the wait
+        ``controller.committed_resend_copies`` copies): a lost commit then costs one Ethernet round trip, not the wait
         until the deadline. (A late commit comes anyway; its sender has nothing to answer before it commits.) The
         commit of an older command that a vehicle still follows is not asked for: it is waited for."""
         s = self.s
@@ -362,7 +362,7 @@ class CommittedAgent(SingleVehicleAgent):
         return [PlanMessage(sender=self.id, step=s.step - 1, outer=0, round=0, phase=PHASE_RESEND,
                             vehicle_ids=np.array(sorted((self.id, q)), dtype=np.int64),
                             plans=np.zeros((0, self.n_p + 1, 5)), final=True)
-                for q in ask for _ in range(self.cfg.controller.committed_copies)]
+                for q in ask for _ in range(self.cfg.controller.committed_resend_copies)]
 
     def _resend(self, msg: PlanMessage) -> list[PlanMessage]:
         """Answer a request for my commit of ``msg.step`` (``PHASE_RESENT``, to the requester, in copies): once per
@@ -375,7 +375,7 @@ class CommittedAgent(SingleVehicleAgent):
         answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
                              plans=plan[None].copy(), final=True, turns_until=self._turns[self.id][msg.step])
-        return [answer] * self.cfg.controller.committed_copies
+        return [answer] * self.cfg.controller.committed_resend_copies
 
     def _waiting_for(self) -> tuple[int, ...]:
         s = self.s

@@ -101,8 +101,10 @@ class ControllerConfig:
     committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss (a message waited for in vain), the "
                                     "agent's conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
-    committed_copies: int = _f(2, "1", "committed: every commit, cluster message, request for a lost commit and answer "
-                               "to it is sent this many times (a lost copy costs nothing while another arrives)", lo=1, hi=5)
+    committed_copies: int = _f(2, "1", "committed: every commit and cluster message is sent this many times (a lost copy "
+                               "costs nothing while another arrives)", lo=1, hi=5)
+    committed_resend_copies: int = _f(4, "1", "committed: every request for a lost commit and every answer to it is sent "
+                                      "this many times (they are rare, and both must arrive)", lo=1, hi=8)
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
     committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",

@@ -274,11 +274,11 @@ def test_a_lost_commit_of_the_previous_step_is_asked_for_again_and_its_answer_us
         asks = [m for m in out1 if m.phase == PHASE_RESEND]
         if order == "resent":
             assert a1.result is None and a1.status().waiting_for == (0,)
-            assert len(asks) == CFG.controller.committed_copies
+            assert len(asks) == CFG.controller.committed_resend_copies
             assert all(m.step == 0 and m.vehicle_ids.tolist() == [0, 1] and len(m.plans) == 0 for m in asks)
             answers = _relay(a0.receive(asks[0]))
             assert _relay(a0.receive(asks[1])) == [] and a0.receive(replace(asks[0], step=5)) == []
-            assert len(answers) == CFG.controller.committed_copies
+            assert len(answers) == CFG.controller.committed_resend_copies
             assert all(m.phase == PHASE_RESENT and m.vehicle_ids.tolist() == [0, 1] for m in answers)
             assert np.array_equal(answers[0].plans[0], m0[0].plans[0])
             for m in answers:
@@ -413,7 +413,7 @@ def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypa
     hit = {step for step, st in seen.items() if st & bad} - {step for step, st in base.items() if st & bad}
     assert hit <= {k}, (hit, k)
     if commit:  # not vacuous: the receiver asked for the commit, got it again and did not wait in vain
-        assert [m.step for m in resent] == [msg.step] * CFG.controller.committed_copies and hit == set()
+        assert [m.step for m in resent] == [msg.step] * CFG.controller.committed_resend_copies and hit == set()
         assert np.array_equal(resent[0].plans, msg.plans)
     elif drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
         assert hit == {k}
