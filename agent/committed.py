@@ -48,7 +48,9 @@ Late and lost messages (docs/controller.md item 8): new plans also keep d_safe t
 of the other members (and of the clusters before) over ``controller.committed_robust_steps`` periods,
 so any vehicle may end up on its committed plan; after a message waited for in vain, or a command that
 did not take effect, the conflict component *takes turns* (``turns_until`` in the commits): one colour
-class of its conflict graph re-plans per step, each vehicle alone against every plan in force.
+class of its conflict graph re-plans per step, each vehicle alone against every plan in force. A commit of the
+previous step that has not come when a step begins is asked for again (``PHASE_RESEND``) and answered at once
+(``PHASE_RESENT``): a lost commit costs a round trip, not the step.
 
 Expected outcomes are status values: ``ok`` (a new plan), ``at goal``, ``turn`` (taking turns, not mine),
 ``hold`` (the cluster kept its
