@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import Config
-from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
 from common.scenario import Scenario
 
 AREA_SLACK_M = 1.0  # a state or plan this far outside the area is not a vehicle of the lab
@@ -99,11 +99,13 @@ def command_problem(cmd: Command, key_vehicle: int | None, lab_step: int, lim: L
 
 def plan_problem(msg: PlanMessage, key_sender: int | None, step: int, lim: Limits) -> str | None:
     """A protocol message on ``key_sender``'s egress or link key while the receiver is at ``step``: a round of
-    the previous, the current or the next step (an agent that got its state list first), of a sub-graph the
-    sender is in, with plans within bounds."""
+    the previous, the current or the next step (an agent that got its state list first; a request for a lost
+    commit or its answer: up to a horizon old), of a sub-graph the sender is in, with plans within bounds."""
     if msg.sender != key_sender:
         return f"sender {msg.sender} on the key of {key_sender}"
-    problem = _plausible_step(msg.step, step, 1, 1)
+    # a request for a lost commit, and its answer, concern an earlier step and can be late (answered by an agent
+    # that got it late): up to a horizon old, as a commit can still be the plan a vehicle follows
+    problem = _plausible_step(msg.step, step, lim.horizon_steps if msg.phase in RESEND_PHASES else 1, 1)
     if problem:
         return f"plan message of {problem}"
     ids = msg.vehicle_ids

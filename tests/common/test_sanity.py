@@ -7,7 +7,7 @@ import pytest
 
 from common import sanity
 from common.config import build_config
-from common.messages import PHASE_SYNC, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import PHASE_SYNC, RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
 from common.scenario import Scenario, formation
 
 CFG = build_config({}, [])
@@ -49,6 +49,11 @@ def test_real_messages_pass():
     assert sanity.command_problem(_command(3), 1, 5, LIM) is None  # late, but a plant keeps the newest
     assert sanity.plan_problem(_plan_message(), 1, 5, LIM) is None
     assert sanity.plan_problem(_plan_message(6), 1, 5, LIM) is None  # a neighbour that is a step ahead
+    # a commit sent again on request, and a request, come late (answered by an agent that got it late)
+    for phase in RESEND_PHASES:
+        assert sanity.plan_problem(replace(_plan_message(3), phase=phase), 1, 5, LIM) is None
+        old = replace(_plan_message(5 - LIM.horizon_steps - 1), phase=phase)
+        assert "step" in (sanity.plan_problem(old, 1, 5, LIM) or "")  # older than a horizon: refused
     assert sanity.metrics_problem(_metrics(), 5) is None
     assert sanity.states_problem(_states(), 5, LIM) is None
     assert sanity.states_problem(_states(0), -1, LIM) is None  # the first one
