@@ -60,6 +60,7 @@ class RunMetrics:
     tracking_sum_m: float = 0.0  # ... summed over the vehicle-steps with a positive one
     tracking_count: int = 0
     _lost_before: set[int] = field(default_factory=set)
+    last_states: np.ndarray | None = None  # (N, 5) after the last step (the formation check's states)
 
     def __post_init__(self) -> None:
         self.refs = FleetReferences(self.paths, self.cfg.vehicle.max_speed_mps)
@@ -164,10 +165,21 @@ class RunMetrics:
                               "statuses": sorted({m.status for m in agent_metrics}) or [NO_AGENT_STATUS]})
 
     def check_formation(self, t_s: float, states: np.ndarray) -> bool:
+        self.last_states = np.array(states, dtype=float)
         reached = bool(self.at_goal(states).all())
         if reached and self.reached_at_s is None:
             self.reached_at_s = t_s
         return reached
+
+    def how_far(self) -> dict:
+        """Where the run ended: vehicles at their goals, and the share of the fleet's start-to-goal distance (straight
+        lines, summed over vehicles) still left (0: every vehicle arrived, 1: the fleet stands where it started)."""
+        starts, goals = np.array(self.scenario.starts)[:, :2], np.array(self.scenario.goals)[:, :2]
+        end = self.last_states[:, :2] if self.last_states is not None else starts
+        total = float(np.hypot(*(goals - starts).T).sum())
+        left = float(np.hypot(*(goals - end).T).sum())
+        at_goal = self.at_goal(self.last_states) if self.last_states is not None else np.zeros(len(starts), dtype=bool)
+        return {"vehicles_at_goal": int(at_goal.sum()), "goal_distance_left": round(left / total, 6) if total > 0 else 0.0}
 
     def summary(self, seed: int | None) -> dict:
         comp = np.array(self.step_compute_ms) if self.step_compute_ms else np.zeros(1)
@@ -179,6 +191,7 @@ class RunMetrics:
             "sim_time_s": round(self.steps * self.cfg.controller.dt_s, 9),
             "reached_formation": self.reached_at_s is not None,
             "time_to_formation_s": self.reached_at_s,
+            **self.how_far(),
             "collisions": self.collision_steps,
             "min_distance_m": self.min_distance_m if math.isfinite(self.min_distance_m) else None,
             "safety_distance_m": self.cfg.controller.safety_distance_m,

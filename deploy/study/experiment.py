@@ -261,7 +261,9 @@ class Runner:
             done += 1
             if is_finished(run_dir):
                 s = json.loads((run_dir / "summary.json").read_text())
-                what = (f"{'reached' if s.get('reached_formation') else 'NOT reached'}, collisions {s.get('collisions')}, "
+                arrived = "" if s.get("reached_formation") or "vehicles_at_goal" not in s else \
+                    f" ({s['vehicles_at_goal']}/{s.get('vehicles')} at their goals, {s.get('goal_distance_left', 0):.0%} of the way left)"
+                what = (f"{'reached' if s.get('reached_formation') else 'NOT reached'}{arrived}, collisions {s.get('collisions')}, "
                         f"path dev {s.get('path_deviation_m', float('nan')):.3f} m, "
                         f"max comp {s.get('max_computation_time_ms', float('nan')):.1f} ms")
             else:

@@ -164,3 +164,17 @@ def test_min_distance_counts_the_initial_configuration():
     plans = [np.repeat(start[k:k + 1], CFG.controller.horizon_steps + 1, axis=0) for k in range(2)]
     m.record_step(0, 0.0, start, [apart], plans, [_metrics(0), _metrics(1)])
     assert m.min_distance_m == pytest.approx(0.26)
+
+
+def test_how_far_counts_the_vehicles_at_their_goals_and_the_share_of_the_way_left():
+    m, sc = _two_apart("scdmpc")  # each 2 m from its goal
+    assert m.summary(1)["vehicles_at_goal"] == 0 and m.summary(1)["goal_distance_left"] == 1.0  # no step yet: at the start
+    end = _states(sc)
+    end[0, :3] = sc.goals[0]  # arrived
+    end[1, 0] = 2.5  # 0.5 m left of 2 m
+    assert not m.check_formation(1.0, end)
+    s = m.summary(1)
+    assert s["vehicles_at_goal"] == 1
+    assert s["goal_distance_left"] == pytest.approx(0.5 / 4.0)
+    end[1, :3] = sc.goals[1]
+    assert m.check_formation(1.2, end) and m.summary(1)["vehicles_at_goal"] == 2 and m.summary(1)["goal_distance_left"] == 0.0
