@@ -12,8 +12,9 @@
   steps in which the agent solved an OCP (a cluster's leader) and those it did not.
 * ``scaling``: ``scdmpc sim`` with both controllers on the same seeds; the ratio of the maximum
   computation time CMPC / SCDMPC (the paper's Fig. 3).
-* ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet; added
-  latency beyond the configured delay at the receiver, and the lab process's CPU share.
+* ``relay``: the lab's Ethernet fabric loaded at the message rate of an N-vehicle fleet, and a bare
+  Python relay beside it (the floor); added latency beyond the configured delay at the receiver, the
+  relay's CPU share, the machine's stolen CPU time (``deploy/study/relay_bench.py``).
 * ``matrix``: the closed-loop matrix (N x seeds x both controllers), a row per N and controller.
 * ``plant``: the lab's cost of one step of each plant (``lab.plant`` ideal and cpm): the state list measured, N
   commands (their plans from it) applied, the period's sub-steps integrated; interleaved, median and p99 per step.
@@ -37,13 +38,11 @@ from pathlib import Path
 import numpy as np
 
 from common.config import load_config
-from common.families import family_scenario
 from common.files import write_json_atomic
 from common.keys import replay_control
 from common.scenario import formation
 from deploy import inprocess
 from deploy.args import int_list
-from deploy.fleet.launch import Fleet
 from deploy.logs.reader import open_run_log
 from deploy.logs.replay import ReplaySchedule
 
@@ -62,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     p.add_argument("--eth-delay", type=float, default=5.0, metavar="MS", help="relay: configured Ethernet delay (default 5)")
     p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="relay: interleaved rounds of the lab and the bare relay (the floor) per vehicle count (default 1)")
     p.add_argument("--log", type=Path, default=None, help="replay: the run.mcap to play")
     p.add_argument("--rates", default="1,10", help="replay: playback rates (default 1,10)")
     p.add_argument("--out", type=Path, default=None,
@@ -173,114 +174,10 @@ def bench_scaling(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _messages_per_agent_step(n: int, config: Path | None = None, overrides: tuple[str, ...] | list[str] = ()) -> float:
-    """Protocol messages one agent sends per step in closed loop (measured on the in-process sim, the formation family:
-    up to 20 vehicles)."""
-    short = load_config(config, [*overrides, "sim.duration_s=4"])
-    out = inprocess.simulate(family_scenario("formation", n, 1, short), short, "scdmpc")
-    return out.messages / out.summary["steps"] / n
-
-
 def bench_relay(args: argparse.Namespace) -> list[dict]:
-    """Load the lab's Ethernet fabric at the message rate of an N-vehicle fleet and time the relay."""
-    # long: one measurement per N (start a lab, fake the agents' tokens, load at a fixed rate, read the
-    # lab's CPU, stop); the steps share the session, the lock and the samples
-    import secrets
-    import threading
+    from deploy.study.relay_bench import bench_relay as run
 
-    from common.codec import encode
-    from common.errors import ConfigError
-    from common.keys import Keys
-    from common.messages import PlanMessage
-    from common.runspec import RunSpec
-    from common.transport import (
-        endpoint,
-        free_tcp_port,
-        open_session,
-        read_stamp,
-        reliable_publisher,
-        reliable_put,
-        session_config,
-        stamp_now,
-    )
-
-    rows = []
-    for n in args.vehicles or [16]:
-        # the bench plays every agent from one session: without access control (which would refuse that); it never
-        # answers, and the lab is to stay at step 0, where the step of its messages is plausible (common/sanity.py)
-        cfg = load_config(args.config, [*args.overrides, f"network.eth.delay_ms={args.eth_delay}", "lab.access_control=false",
-                                        "lab.step_timeout_s=600"])
-        per_agent = _messages_per_agent_step(n, args.config, args.overrides)
-        rate = per_agent * n / cfg.controller.dt_s
-        out = Path(f"/tmp/scdmpc-bench-relay-{secrets.token_hex(3)}")
-        out.mkdir(parents=True)
-        spec = RunSpec(f"bench{secrets.token_hex(3)}", endpoint(free_tcp_port()), "scdmpc", cfg,
-                       family_scenario("formation", n, 1, cfg), out)
-        spec.write(out / "run_spec.json")
-        keys = Keys(spec.run_id)
-        fleet = Fleet(spec, out, quiet=True)
-        added: list[float] = []
-        lock = threading.Lock()
-        delay_ns = args.eth_delay * 1e6
-        try:
-            fleet.start_lab()
-            with open_session(session_config("client", connect=[spec.endpoint])) as s:
-                fleet.wait_alive(s, [keys.lab_alive()], 30, "lab")
-                tokens = [s.liveliness().declare_token(keys.agent_alive(i)) for i in range(n)]
-
-                def on_link(sample, lock=lock, added=added, delay_ns=delay_ns) -> None:
-                    sent = read_stamp(sample)
-                    if sent is not None:
-                        with lock:
-                            added.append((time.time_ns() - sent - delay_ns) / 1e6)
-
-                sub = s.declare_subscriber(keys.all_links(), on_link)
-                pubs = [reliable_publisher(s, keys.egress(i)) for i in range(n)]
-                reliable_put(s, keys.control(), b"start")
-                time.sleep(0.5)
-                lab_pid = fleet.procs["lab"].pid
-                cpu0, t0 = _cpu_seconds(lab_pid), time.monotonic()
-                payloads = []
-                for i in range(n):
-                    ids = np.array(sorted({i, (i + 1) % n, (i + 2) % n, (i + 3) % n}), dtype=np.int64)
-                    # plausible plans (inside the area, within the vehicles' limits): the lab checks every message
-                    plans = np.random.default_rng(i).uniform([1.0, 1.0, -3.0, 0.0, -0.5], [3.0, 3.0, 3.0, 0.8, 0.5],
-                                                             size=(len(ids), cfg.controller.horizon_steps + 1, 5))
-                    payloads.append(encode(PlanMessage(sender=i, step=0, outer=0, round=0, phase=0, vehicle_ids=ids,
-                                                       plans=plans)))
-                period = 1.0 / rate
-                sent = 0
-                start = time.monotonic()
-                while time.monotonic() - start < args.seconds:
-                    i = sent % n
-                    pubs[i].put(payloads[i], attachment=stamp_now())
-                    sent += 1
-                    sleep = start + sent * period - time.monotonic()
-                    if sleep > 0:
-                        time.sleep(sleep)
-                time.sleep(0.5)
-                cpu1, t1 = _cpu_seconds(lab_pid), time.monotonic()
-                sub.undeclare()
-                for t in tokens:
-                    t.undeclare()
-                reliable_put(s, keys.control(), b"stop")
-        finally:
-            fleet.shutdown()
-        with lock:
-            arr = np.array(added)
-        if arr.size == 0:
-            raise ConfigError(f"bench relay: the lab delivered none of {sent} messages; see {out / 'logs' / 'lab.log'}")
-        rows.append({"vehicles": n, "msgs_per_agent_step": per_agent, "egress_per_s": rate, "sent": sent,
-                     "delivered": int(arr.size), "eth_delay_ms": args.eth_delay,
-                     "added_p50_ms": float(np.percentile(arr, 50)), "added_p99_ms": float(np.percentile(arr, 99)),
-                     "added_max_ms": float(arr.max()), "lab_cpu_share": (cpu1 - cpu0) / (t1 - t0)})
-        print(f"relay: {rows[-1]}", file=sys.stderr)
-    return rows
-
-
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return run(args)
 
 
 def _matrix_run(job: tuple) -> dict:
