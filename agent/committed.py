@@ -225,6 +225,10 @@ class CommitStep:
     def leader(self) -> int:
         return self.cluster[0]
 
+    def command_step(self, q: int) -> int:
+        """The step of the command vehicle q follows: the previous step's, unless the lab says an older one."""
+        return self.command_steps.get(q, self.step - 1)
+
 
 class CommittedAgent(SingleVehicleAgent):
     """Agent ``agent_id`` of the committed-plan variant (implements :class:`agent.controller.Controller`)."""
@@ -360,7 +364,7 @@ class CommittedAgent(SingleVehicleAgent):
         until the deadline. (A late commit comes anyway; its sender has nothing to answer before it commits.) The
         commit of an older command that a vehicle still follows is not asked for: it is waited for."""
         s = self.s
-        ask = [q for q in s.missing if s.command_steps.get(q, s.step - 1) == s.step - 1]
+        ask = [q for q in s.missing if s.command_step(q) == s.step - 1]
         return [PlanMessage(sender=self.id, step=s.step - 1, outer=0, round=0, phase=PHASE_RESEND,
                             vehicle_ids=np.array(sorted((self.id, q)), dtype=np.int64),
                             plans=np.zeros((0, self.n_p + 1, 5)), final=True)
@@ -399,7 +403,7 @@ class CommittedAgent(SingleVehicleAgent):
         tol = self.cfg.controller.plan_tolerance_m
         s.committed, missing, void = {}, [], []
         for q in (self.id, *s.in_range):
-            c = s.command_steps.get(q, s.step - 1)
+            c = s.command_step(q)
             if not s.controlled[q] and (c < 0 or c not in self._plans.get(q, {})):
                 # its agent is gone and it follows no plan I know: the lab brakes it (lab_sim.plant; derived by all
                 # alike). One that follows a plan I know is on it to its end (at rest), as any committed plan.
@@ -485,8 +489,8 @@ class CommittedAgent(SingleVehicleAgent):
         """Vehicle q committed a new plan in the previous step, and the state list says it follows an older
         command whose plan differs (a hold or a turn not taken changes nothing)."""
         s = self.s
-        c = s.command_steps.get(q)
-        if s.step == 0 or c is None or c >= s.step - 1:
+        c = s.command_step(q)
+        if s.step == 0 or c >= s.step - 1:
             return False
         new, old = self._plans.get(q, {}).get(s.step - 1), self._plans.get(q, {}).get(c)
         if new is None or old is None:
