@@ -2,7 +2,7 @@
 
 Wire format: a msgpack map ``{"type": <class name>, "v": <schema>, "f": {field: value}}``; numpy
 arrays become ``{"nd": [dtype, shape, raw bytes]}``. :func:`decode` validates the type, the
-schema version, the field set and the field types, and raises :class:`CodecError` (never anything
+schema version, the field set and the field types (an array's number of dimensions too), and raises :class:`CodecError` (never anything
 else) for anything malformed, truncated or unexpected.
 
 The JSON view of a message (for viewers such as Foxglove, which cannot read msgpack) is
@@ -23,6 +23,8 @@ from common.errors import CodecError
 from common.messages import ARRAY_RANKS, MESSAGE_TYPES, SCHEMA_VERSION
 
 _ALLOWED_DTYPES = {"<f8", "<f4", "<i8", "<i4", "|u1"}
+_ITEMSIZE = {d: np.dtype(d).itemsize for d in _ALLOWED_DTYPES}
+_FLOAT_DTYPES = {"<f8", "<f4"}
 
 
 def _pack(value: Any) -> Any:
@@ -55,45 +57,73 @@ def _unpack_array(value: Any, where: str) -> np.ndarray:
     dtype, shape, raw = value["nd"]
     if dtype not in _ALLOWED_DTYPES or not isinstance(shape, list) or not isinstance(raw, bytes):
         raise CodecError(f"{where}: bad array header")
-    if not all(isinstance(s, int) and 0 <= s < 1 << 24 for s in shape):
+    if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1 << 24 for s in shape):
         raise CodecError(f"{where}: bad array shape {shape}")
-    count = int(np.prod(shape)) if shape else 1
-    if count * np.dtype(dtype).itemsize != len(raw):
-        raise CodecError(f"{where}: array of shape {shape} needs {count * np.dtype(dtype).itemsize} bytes, got {len(raw)}")
+    size = math.prod(shape) * _ITEMSIZE[dtype]  # math.prod: np.prod costs 7 us on a short list (every message)
+    if size != len(raw):
+        raise CodecError(f"{where}: array of shape {shape} needs {size} bytes, got {len(raw)}")
     arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
-    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+    if dtype in _FLOAT_DTYPES and not np.isfinite(arr).all():
         raise CodecError(f"{where}: array holds NaN or infinity")
     return arr
 
 
-def _check(value: Any, hint: Any, where: str) -> Any:
-    origin = typing.get_origin(hint)
+def _check_bool(value: Any, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise CodecError(f"{where}: expected a bool")
+    return value
+
+
+def _check_int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise CodecError(f"{where}: expected an integer")
+    return value
+
+
+def _check_float(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CodecError(f"{where}: expected a number")
+    return float(value)
+
+
+def _check_str(value: Any, where: str) -> str:
+    if not isinstance(value, str):
+        raise CodecError(f"{where}: expected a string")
+    return value
+
+
+def _check_int_tuple(value: Any, where: str) -> tuple:
+    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        raise CodecError(f"{where}: expected a list of integers")
+    return tuple(value)
+
+
+def _ranked_array(rank: int) -> Any:
+    def check(value: Any, where: str) -> np.ndarray:
+        arr = _unpack_array(value, where)
+        if arr.ndim != rank:
+            raise CodecError(f"{where}: an array of {arr.ndim} dimensions, expected {rank}")
+        return arr
+    return check
+
+
+def _checker(hint: Any, rank: int | None = None) -> Any:
+    """The function that checks and converts a decoded value of a field with type ``hint`` (an array: of ``rank``
+    dimensions)."""
     if hint is np.ndarray:
-        return _unpack_array(value, where)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise CodecError(f"{where}: expected a bool")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise CodecError(f"{where}: expected an integer")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise CodecError(f"{where}: expected a number")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise CodecError(f"{where}: expected a string")
-        return value
-    if origin is tuple:
-        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            raise CodecError(f"{where}: expected a list of integers")
-        return tuple(value)
-    raise CodecError(f"{where}: unsupported field type {hint}")
+        return _ranked_array(rank) if rank is not None else _unpack_array
+    simple = {bool: _check_bool, int: _check_int, float: _check_float, str: _check_str}
+    if hint in simple:
+        return simple[hint]
+    if typing.get_origin(hint) is tuple:
+        return _check_int_tuple
+    raise TypeError(f"unsupported field type {hint}")  # a message type the codec cannot carry: a bug, at import
 
 
 _HINTS = {name: typing.get_type_hints(cls) for name, cls in MESSAGE_TYPES.items()}
+# per message type: field -> (its checker, the "Type.field" an error names)
+_CHECKS = {name: {k: (_checker(h, ARRAY_RANKS.get((name, k))), f"{name}.{k}") for k, h in hints.items()}
+           for name, hints in _HINTS.items()}
 # fields a message must carry: those without a default (a field added later with a default may be
 # missing, so logs written before it was added still decode)
 _REQUIRED = {name: {f.name for f in dataclasses.fields(cls)
@@ -117,10 +147,14 @@ def decode(payload: bytes, expected: type | None = None) -> Any:
     cls = MESSAGE_TYPES[name]
     if expected is not None and cls is not expected:
         raise CodecError(f"expected a {expected.__name__}, got a {name}")
-    hints = _HINTS[name]
-    if not isinstance(fields, dict) or not _REQUIRED[name] <= set(fields) <= set(hints):
+    checks = _CHECKS[name]
+    if not isinstance(fields, dict) or not _REQUIRED[name] <= fields.keys() <= checks.keys():
         raise CodecError(f"{name}: fields do not match the schema")
-    return cls(**{k: _check(v, hints[k], f"{name}.{k}") for k, v in fields.items()})
+    out = {}
+    for k, v in fields.items():
+        check, where = checks[k]
+        out[k] = check(v, where)
+    return cls(**out)
 
 
 # -- the JSON view --------------------------------------------------------------------------------------

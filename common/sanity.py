@@ -56,19 +56,25 @@ def _bounded(values: np.ndarray, lim: Limits, what: str) -> str | None:
         return None
     if not np.isfinite(values).all():
         return f"{what}: not finite"
+    flat = values.reshape(-1, values.shape[-1])
+    lo, hi = flat.min(axis=0), flat.max(axis=0)  # two reductions for every column (each costs microseconds)
     w, h = lim.area_m
-    x, y = values[..., 0], values[..., 1]
-    if x.min() < -AREA_SLACK_M or x.max() > w + AREA_SLACK_M or y.min() < -AREA_SLACK_M or y.max() > h + AREA_SLACK_M:
+    if lo[0] < -AREA_SLACK_M or hi[0] > w + AREA_SLACK_M or lo[1] < -AREA_SLACK_M or hi[1] > h + AREA_SLACK_M:
         return f"{what}: a position outside the area ({w:g} x {h:g} m, +-{AREA_SLACK_M:g} m)"
-    return _inputs_bounded(values[..., 3], values[..., 4], lim, what)
+    return _limits_exceeded(max(-lo[3], hi[3]), max(-lo[4], hi[4]), lim, what)
 
 
 def _inputs_bounded(speed: np.ndarray, steer: np.ndarray, lim: Limits, what: str) -> str | None:
     """Why speeds and steering angles (finite) exceed the vehicles' limits, or None."""
-    if np.abs(speed).max() > lim.max_speed_mps:
-        return f"{what}: a speed of {np.abs(speed).max():.3g} m/s (at most {lim.max_speed_mps:.3g})"
-    if np.abs(steer).max() > lim.max_steering_rad:
-        return f"{what}: a steering angle of {np.abs(steer).max():.3g} rad (at most {lim.max_steering_rad:.3g})"
+    return _limits_exceeded(np.abs(speed).max(), np.abs(steer).max(), lim, what)
+
+
+def _limits_exceeded(speed: float, steer: float, lim: Limits, what: str) -> str | None:
+    """Why the largest |speed| and |steering angle| exceed the vehicles' limits, or None."""
+    if speed > lim.max_speed_mps:
+        return f"{what}: a speed of {speed:.3g} m/s (at most {lim.max_speed_mps:.3g})"
+    if steer > lim.max_steering_rad:
+        return f"{what}: a steering angle of {steer:.3g} rad (at most {lim.max_steering_rad:.3g})"
     return None
 
 
@@ -108,9 +114,9 @@ def plan_problem(msg: PlanMessage, key_sender: int | None, step: int, lim: Limit
     problem = _plausible_step(msg.step, step, lim.horizon_steps if msg.phase in RESEND_PHASES else 1, 1)
     if problem:
         return f"plan message of {problem}"
-    ids = msg.vehicle_ids
-    if len(ids) > lim.n or (len(ids) and (ids.min() < 0 or ids.max() >= lim.n)) or len(np.unique(ids)) != len(ids):
-        return f"vehicle ids {ids.tolist()[:8]} (expected distinct ids 0..{lim.n - 1})"
+    ids = msg.vehicle_ids.tolist()  # a short list: Python is faster here than numpy's reductions
+    if len(ids) > lim.n or (ids and (min(ids) < 0 or max(ids) >= lim.n)) or len(set(ids)) != len(ids):
+        return f"vehicle ids {ids[:8]} (expected distinct ids 0..{lim.n - 1})"
     if not 0 <= msg.outer <= MAX_COUNT or not 0 <= msg.round <= MAX_COUNT:
         return f"outer iteration {msg.outer}, round {msg.round} (expected 0..{MAX_COUNT})"
     return _bounded(msg.plans, lim, "plans")

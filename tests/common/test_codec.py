@@ -82,3 +82,13 @@ def test_a_field_added_later_with_a_default_may_be_missing_an_unknown_one_may_no
     obj["f"]["surprise"] = 1
     with pytest.raises(CodecError, match="fields"):
         codec.decode(msgpack.packb(obj))
+
+
+@pytest.mark.parametrize("msg", SAMPLES[:3], ids=lambda m: type(m).__name__)
+def test_an_array_of_the_wrong_number_of_dimensions_is_refused(msg):
+    for name, value in vars(msg).items():
+        if isinstance(value, np.ndarray) and value.size:
+            for bad in (value[None], value.reshape(-1)) if value.ndim > 1 else (value[None],):  # one dimension more or fewer
+                wrong = codec.encode(type(msg)(**{**vars(msg), name: np.asarray(bad)}))
+                with pytest.raises(CodecError, match=f"{type(msg).__name__}.{name}: an array of"):
+                    codec.decode(wrong)
