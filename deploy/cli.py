@@ -115,9 +115,9 @@ def build_scenario(args: argparse.Namespace, cfg: Config) -> Scenario:
     return scenario
 
 
-RESULT_KEYS = ("reached_formation", "time_to_formation_s", "vehicles_at_goal", "goal_distance_left", "collisions", "min_distance_m", "path_deviation_m",
-               "speed_deviation_mps", "max_computation_time_ms", "p50_computation_time_ms", "max_inconsistency_m",
-               "sync_rounds_max", "outer_iterations_max", "fallbacks")
+RESULT_KEYS = ("reached_formation", "time_to_formation_s", "vehicles_at_goal", "goal_distance_left", "collisions",
+               "min_distance_m", "path_deviation_m", "speed_deviation_mps", "max_computation_time_ms",
+               "p50_computation_time_ms", "max_inconsistency_m", "sync_rounds_max", "outer_iterations_max", "fallbacks")
 
 
 def print_result(summary: dict) -> None:
