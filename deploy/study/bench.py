@@ -42,7 +42,7 @@ from common.files import write_json_atomic
 from common.keys import replay_control
 from common.scenario import formation
 from deploy import inprocess
-from deploy.args import int_list
+from deploy.args import int_list, positive_int, seconds
 from deploy.logs.reader import open_run_log
 from deploy.logs.replay import ReplaySchedule
 
@@ -54,14 +54,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int_list, default=None,
                    help="vehicle counts (default: ocp 2-6, cmpc 2,4,8,12,16, agent 4, scaling 8,16, plant 4,8,20)")
     p.add_argument("--seeds", type=int_list, default=[1, 2, 3], help="scenario seeds (default 1-3)")
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds per run (default: config)")
+    p.add_argument("--duration", type=seconds, default=None, help="simulated seconds per run (default: config)")
     p.add_argument("--config", type=Path, default=None, help="config TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     p.add_argument("--cores", type=int, default=1, help="pin the benchmark to this many cores (default 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     p.add_argument("--eth-delay", type=float, default=5.0, metavar="MS", help="relay: configured Ethernet delay (default 5)")
-    p.add_argument("--seconds", type=float, default=20.0, help="relay: how long to load the fabric (default 20)")
-    p.add_argument("--rounds", type=int, default=1,
+    p.add_argument("--seconds", type=seconds, default=20.0, help="relay: how long to load the fabric (default 20)")
+    p.add_argument("--rounds", type=positive_int, default=1,
                    help="relay: interleaved rounds of the lab and the bare relay (the floor) per vehicle count (default 1)")
     p.add_argument("--log", type=Path, default=None, help="replay: the run.mcap to play")
     p.add_argument("--rates", default="1,10", help="replay: playback rates (default 1,10)")

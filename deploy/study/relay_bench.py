@@ -210,7 +210,7 @@ def bench_relay(args: argparse.Namespace) -> list[dict]:
         rate, payloads = per_agent * n / cfg.controller.dt_s, _payloads(n, cfg)
         base = {"vehicles": n, "msgs_per_agent_step": round(per_agent, 3), "egress_per_s": round(rate, 1),
                 "eth_delay_ms": args.eth_delay}
-        for round_ in range(1, max(args.rounds, 1) + 1):
+        for round_ in range(1, args.rounds + 1):
             work = Path(tempfile.mkdtemp(prefix="scdmpc-bench-relay-"))
             try:
                 rows.append({**base, "relay": "lab", "round": round_, **_lab_row(n, args, cfg, rate, payloads, work)})
