@@ -111,3 +111,18 @@ class Controller(Protocol):
     def neighbours_at(self, states: VehicleStates) -> tuple[int, ...]:
         """The coupling neighbours the controller will have for this state list (subscribe before solving)."""
         ...
+
+
+# -- what every shell does with a state list ------------------------------------------------------------------
+def is_new_state_list(status: Status, msg: VehicleStates) -> bool:
+    """A state list of a step after the controller's own: the others are copies (``lab.wifi_copies``) or lists
+    overtaken by a newer one on a jittery link, which every shell drops."""
+    return msg.step > status.step
+
+
+def end_superseded(ctrl: Controller, status: Status) -> list[PlanMessage] | None:
+    """Before a new state list begins its step: the messages that give up the step under way (``superseded``), or
+    None if there is none undecided."""
+    if status.decided or status.step < 0:
+        return None
+    return ctrl.abort_step("superseded")

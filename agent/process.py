@@ -22,7 +22,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.controller import Controller, answer_deadline_ns
+from agent.controller import Controller, answer_deadline_ns, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common import codec, sanity
 from common.access import Credential, user_of
@@ -150,15 +150,16 @@ class AgentShell:
         status = self.core.status()
         try:
             msg = codec.decode(payload, VehicleStates)
-            if msg.step <= status.step and msg.sender == "lab":
-                return  # a copy (lab.wifi_copies), or overtaken by a newer state list (jitter)
+            if msg.sender == "lab" and not is_new_state_list(status, msg):
+                return  # a copy or an overtaken list: dropped (a forged one goes on to be refused)
             problem = sanity.states_problem(msg, status.step, self.limits)
             if problem:
                 raise CodecError(problem)
         except CodecError as exc:
             return self._refused(key, str(exc))
-        if not status.decided and status.step >= 0:
-            self._publish(self.core.abort_step("superseded"))  # a newer state list came before this step ended
+        ending = end_superseded(self.core, status)  # a newer state list came before this step ended
+        if ending is not None:
+            self._publish(ending)
             self._maybe_finish()
         self._recv_ns = recv_ns
         self._sent = False

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller, StepResult, answer_deadline_ns
+from agent.controller import Controller, StepResult, answer_deadline_ns, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
@@ -164,12 +164,11 @@ class TimedBus:
         if kind == "state":
             self.relay.delivered(item, due)
             msg = codec.decode(item.payload, VehicleStates)
-            if msg.step <= status.step:
-                return  # overtaken by a newer state list (jitter)
-            if not status.decided and status.step >= 0:
-                out += c.abort_step("superseded")
-                self._emit(k, out, start)
-                out = []
+            if not is_new_state_list(status, msg):
+                return  # a copy or an overtaken list
+            ending = end_superseded(c, status)
+            if ending is not None:
+                self._emit(k, ending, start)
             self.compute_ns[k] = self.solver_ns[k] = 0
             self.answered[k] = False
             deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller
+from agent.controller import Controller, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common.errors import ConfigError
 from common.messages import PHASE_ABORT, PHASE_COMMIT, RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
@@ -213,8 +213,9 @@ class _Rerun:
     def state_list(self, msg: VehicleStates) -> Divergence | None:
         """A state list ends the current step (superseded if undecided) and begins the next."""
         if self.current >= 0:
-            if self.ctrl.result is None:
-                self.collect(self.ctrl.abort_step("superseded"))
+            ending = end_superseded(self.ctrl, self.ctrl.status())
+            if ending is not None:
+                self.collect(ending)
             d = self.check(self.current)
             if d:
                 return d
@@ -232,8 +233,8 @@ class _Rerun:
             if kind == "state":
                 if msg.step >= self.hi:
                     break
-                if msg.step <= self.current:
-                    continue  # a copy (lab.wifi_copies) or overtaken: the agent shell drops it too
+                if not is_new_state_list(self.ctrl.status(), msg):
+                    continue  # a copy or an overtaken list, as in the shells
                 d = self.state_list(msg)
                 if d:
                     return d
