@@ -126,3 +126,9 @@ def end_superseded(ctrl: Controller, status: Status) -> list[PlanMessage] | None
     if status.decided or status.step < 0:
         return None
     return ctrl.abort_step("superseded")
+
+
+def advances_on(status: Status, msg: PlanMessage) -> bool:
+    """Whether a received message can let the undecided step under way advance: one of its step, or a late one of
+    the previous step (a commit the step waits for, committed variant)."""
+    return not status.decided and msg.step in (status.step, status.step - 1)

@@ -22,7 +22,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.controller import Controller, answer_deadline_ns, end_superseded, is_new_state_list
+from agent.controller import Controller, advances_on, answer_deadline_ns, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common import codec, sanity
 from common.access import Credential, user_of
@@ -198,15 +198,13 @@ class AgentShell:
             problem = sanity.plan_problem(msg, ends[0] if ends else None, self.core.status().step, self.limits)
             if problem:
                 raise CodecError(problem)
-            if msg.plans.ndim != 3 or (msg.phase == 0 and msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)) \
-                    or (msg.phase == 0 and len(msg.plans) != len(msg.vehicle_ids)):
+            if msg.phase == 0 and (msg.plans.shape[1:] != (self.cfg.controller.horizon_steps + 1, 5)
+                                   or len(msg.plans) != len(msg.vehicle_ids)):  # the codec refuses plans not 3-D
                 raise CodecError(f"plans of shape {msg.plans.shape} for {len(msg.vehicle_ids)} vehicles")
         except CodecError as exc:
             return self._refused(key, str(exc))
         self._publish(self.core.receive(msg))  # an answer (a commit asked for again) goes out at once
-        status = self.core.status()
-        # a late message of the previous step can be what the step waits for (committed variant)
-        if not status.decided and msg.step in (status.step, status.step - 1):
+        if advances_on(self.core.status(), msg):
             self._publish(self.core.advance(time.time_ns()))
             self._maybe_finish()
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller, end_superseded, is_new_state_list
+from agent.controller import Controller, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common.errors import ConfigError
 from common.messages import PHASE_ABORT, PHASE_COMMIT, RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
@@ -240,8 +240,7 @@ class _Rerun:
                     return d
             else:
                 self.ctrl.receive(msg)  # its answers (commits sent again) are not compared: see _add_output
-                # as the shell: a late (or resent) commit of the previous step can be what the step waits for
-                if self.ctrl.result is None and msg.step in (self.current, self.current - 1):
+                if advances_on(self.ctrl.status(), msg):  # as the shell
                     self.collect(self.ctrl.advance())
         self.wall_events()
         return self.check(self.current) if 0 <= self.current < self.hi else None
