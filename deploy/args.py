@@ -39,6 +39,26 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Within it, Ctrl-C and SIGTERM wait: one that comes is raised as KeyboardInterrupt on exit (main thread only), so
+    that a step such as starting a child process and registering it is not cut in half (a child started but not yet
+    registered would be left behind by the cleanup). Unlike a blocked signal mask, nothing is inherited by a child."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    stops = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, lambda signum, _frame: came.append(signum)) for s in stops}
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    if came:
+        raise KeyboardInterrupt
+
+
 def positive_int(text: str) -> int:
     try:
         value = int(text)

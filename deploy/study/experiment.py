@@ -34,7 +34,7 @@ from typing import Any
 from common.errors import ConfigError
 from common.families import GENERATORS, family_scenario
 from common.files import write_atomic, write_json_atomic
-from deploy.args import int_list, positive_int, seconds
+from deploy.args import int_list, interrupts_held, positive_int, seconds
 from deploy.fleet.launch import PROJECT_ROOT, child_env
 from deploy.study import results
 
@@ -243,10 +243,13 @@ class Runner:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_dir / "params.json", asdict(run))
         log = open(run_dir / "run.log", "wb")  # noqa: SIM115 - closed when the run ends
-        proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=self.env, cwd=str(PROJECT_ROOT),
-                                start_new_session=True)
-        self.running[run.run_id] = (proc, run, time.monotonic(), log)
+        # a stop (Ctrl-C, SIGTERM) that came while the child is started but not yet in self.running would leave it
+        # behind (seen in CI): the stop waits until it is registered, then the cleanup finds it
+        with interrupts_held():
+            proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=self.env, cwd=str(PROJECT_ROOT),
+                                    start_new_session=True)
+            self.running[run.run_id] = (proc, run, time.monotonic(), log)
 
     def _reap(self, done: int, total: int, t_start: float) -> int:
         for run_id, (proc, _run, t0, log) in list(self.running.items()):

@@ -213,3 +213,20 @@ def test_bench_agent_splits_every_agent_step_into_solver_and_the_rest(tmp_path):
     assert rows["solving"]["solver_median_ms"] > 0
     for r in rows.values():
         assert 0 < r["overhead_median_ms"] <= r["step_median_ms"] and r["step_p99_ms"] >= r["step_median_ms"]
+
+
+def test_a_stop_that_comes_while_interrupts_are_held_is_raised_when_they_are_released():
+    import os
+    import signal
+
+    from deploy.args import interrupts_held, sigterm_as_interrupt
+
+    reached = []
+    with sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt):
+        with interrupts_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            reached.append("the held block ran to its end")
+    assert reached == ["the held block ran to its end"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are back
+    with interrupts_held():  # nothing came: nothing is raised
+        pass
