@@ -222,11 +222,12 @@ def test_a_stop_that_comes_while_interrupts_are_held_is_raised_when_they_are_rel
     from deploy.args import interrupts_held, sigterm_as_interrupt
 
     reached = []
+    before = signal.getsignal(signal.SIGINT)  # pytest-xdist's workers ignore SIGINT
     with sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt):
         with interrupts_held():
             os.kill(os.getpid(), signal.SIGTERM)
             reached.append("the held block ran to its end")
     assert reached == ["the held block ran to its end"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are back
+    assert signal.getsignal(signal.SIGINT) is before  # the handlers are back
     with interrupts_held():  # nothing came: nothing is raised
         pass
