@@ -6,10 +6,10 @@ to the plant, metrics, step records, formation check); the same controllers
 encoded and decoded by the codec; a message goes to every agent of its sender's sub-graph (its
 ``vehicle_ids``), as on the lab's fabric. Two timings (``sim.timing``):
 
-* ``ideal`` (:class:`InProcessBus`): no network; round by round until every controller has
-  decided. Each controller's computation is timed on its own, and a virtual clock per controller
-  (its own compute time, plus waiting for the messages it needed) gives the time each would have
-  taken on its own compute node: a step's computation time is the slowest controller's. Decisions
+* ``ideal`` (:class:`InProcessBus`): no network; the messages in the order they were sent until every
+  controller has decided. Each controller's computation is timed on its own, and a virtual clock per
+  controller (its own compute time, plus waiting for the messages it needed) gives the time each would
+  have taken on its own compute node: a step's computation time is the slowest controller's. Decisions
   are deterministic for a given seed; only the measured times vary.
 * ``modelled`` (:class:`TimedBus`): every message on the simulated time line. The state lists,
   the agents' messages and the commands go through the lab core's :class:`~lab_sim.core.Relay`
@@ -65,48 +65,46 @@ class InProcessBus:
         self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
-    def _deliver(self, queue: list[tuple[int, bytes]]) -> tuple[dict[int, int], list[tuple[int, bytes]]]:
-        """Deliver every queued message to its recipients; returns controller -> latest arrival stamp, and the
-        answers the recipients sent at once (stamped with the arrival)."""
-        arrival: dict[int, int] = {}
-        answers: list[tuple[int, bytes]] = []
-        for stamp, raw in queue:
-            msg = codec.decode(raw, PlanMessage)
-            self.messages += 1
-            for dst in msg.vehicle_ids.tolist():
-                k = self.by_vehicle.get(dst)
-                if dst != msg.sender and k is not None:
-                    answers += [(stamp, codec.encode(m)) for m in self.controllers[k].receive(msg)]
-                    arrival[k] = max(arrival.get(k, 0), stamp)
-        return arrival, answers
-
     def run_step(self, states_msg: VehicleStates) -> tuple[list[StepResult], list[float]]:
-        """Run one protocol step to completion; returns results and per-controller virtual times [ms]."""
+        """Run one protocol step to completion; returns results and per-controller virtual times [ms].
+
+        Messages are delivered one at a time in the order of their virtual send times, and a controller
+        that has not decided handles each as it arrives: its clock moves to the arrival, plus the time it
+        took. So a controller's time is what it waited for the messages it needed and its own work, not the
+        latest of every message that came on the way (delivered a round at a time, the slowest solve of each
+        round set everyone's clock)."""
         payload = codec.encode(states_msg)
         clock = [0] * len(self.controllers)
-        queue: list[tuple[int, bytes]] = []  # (virtual send time [ns], encoded message)
+        queue: list[tuple[int, int, bytes]] = []  # (virtual send time [ns], order, encoded message)
+        order = itertools.count()
         for k, c in enumerate(self.controllers):
             t0 = time.perf_counter_ns()
             out = c.begin_step(codec.decode(payload, VehicleStates))
             clock[k] += time.perf_counter_ns() - t0
-            queue += [(clock[k], codec.encode(m)) for m in out]
-        while any(c.result is None for c in self.controllers):
-            if not queue:
-                waiting = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
-                raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {waiting}")
-            batch = queue
-            arrival, queue = self._deliver(batch)
-            for k in sorted(arrival):
-                c = self.controllers[k]
-                if c.result is not None:
+            for m in out:
+                heapq.heappush(queue, (clock[k], next(order), codec.encode(m)))
+        while queue:
+            stamp, _, raw = heapq.heappop(queue)
+            msg = codec.decode(raw, PlanMessage)
+            self.messages += 1
+            for dst in msg.vehicle_ids.tolist():
+                k = self.by_vehicle.get(dst)
+                if dst == msg.sender or k is None:
                     continue
-                clock[k] = max(clock[k], arrival[k])
+                c = self.controllers[k]
+                if c.result is not None:  # decided: it keeps the message for later steps, answers at once
+                    for m in c.receive(msg):
+                        heapq.heappush(queue, (stamp, next(order), codec.encode(m)))
+                    continue
+                clock[k] = max(clock[k], stamp)
                 t0 = time.perf_counter_ns()
-                out = c.advance()
+                out = c.receive(msg) + c.advance()
                 clock[k] += time.perf_counter_ns() - t0
-                queue += [(clock[k], codec.encode(m)) for m in out]
-        while queue:  # the last round's messages (e.g. commits the next step needs), and what they are answered
-            _, queue = self._deliver(queue)
+                for m in out:
+                    heapq.heappush(queue, (clock[k], next(order), codec.encode(m)))
+        stalled = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
+        if stalled:
+            raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {stalled}")
         return [c.result for c in self.controllers], [t * 1e-6 for t in clock]  # type: ignore[misc]
 
 

@@ -1,11 +1,15 @@
 """Closed-loop behaviour: head-on encounter, CMPC vs SCDMPC agreement, a small formation run."""
 
+import time
+
 import numpy as np
 import pytest
 
 from common.config import build_config
+from common.messages import PHASE_COMMIT, PlanMessage, VehicleStates
+from common.nodes import Node
 from common.scenario import Scenario, formation
-from deploy.inprocess import simulate
+from deploy.inprocess import InProcessBus, simulate
 
 
 def _head_on(cfg):
@@ -153,3 +157,42 @@ def test_a_vehicle_a_few_centimetres_off_its_plan_in_a_full_lock_turn_keeps_it()
     assert s["max_tracking_error_m"] > 0.02, "a case with the large deviation it is about"
     assert s["reached_formation"] and s["collisions"] == 0
     assert s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
+
+
+class _Timed:
+    """A controller that works ``work_s`` when its step begins, then sends one message to ``to`` and decides,
+    or (``waits_for``) decides when that sender's message comes."""
+
+    def __init__(self, i: int, work_s: float = 0.0, to: tuple[int, ...] = (), waits_for: int | None = None):
+        self.node, self.i, self.work_s, self.to, self.waits_for = Node.agent(i), i, work_s, to, waits_for
+        self.result, self.got = None, []
+
+    def begin_step(self, states, deadline_ns=None):
+        until = time.perf_counter() + self.work_s
+        while time.perf_counter() < until:  # busy: the bus times the controller's own work
+            pass
+        if self.waits_for is not None:
+            return []
+        self.result = "decided"
+        return [PlanMessage(sender=self.i, step=states.step, outer=0, round=0, phase=PHASE_COMMIT,
+                            vehicle_ids=np.array(sorted((self.i, *self.to)), dtype=np.int64),
+                            plans=np.zeros((1, 2, 5)), final=True)] if self.to else []
+
+    def receive(self, msg):
+        self.got.append(msg.sender)
+        return []
+
+    def advance(self, now_ns=None):
+        if self.result is None and self.waits_for in self.got:
+            self.result = "decided"
+        return []
+
+
+def test_an_agents_virtual_time_waits_for_the_messages_it_needs_not_for_every_message_on_the_way():
+    # agent 2 needs agent 1's message (sent at once); agent 0's comes to it too, after 80 ms of work
+    slow, fast, waiting = _Timed(0, 0.08, to=(2,)), _Timed(1, 0.0, to=(2,)), _Timed(2, waits_for=1)
+    states = VehicleStates(sender="lab", step=0, sim_time_ns=0, states=np.zeros((3, 5)))
+    results, clocks_ms = InProcessBus([slow, fast, waiting]).run_step(states)
+    assert results == ["decided"] * 3 and sorted(waiting.got) == [0, 1]  # it got both
+    assert clocks_ms[0] >= 80.0
+    assert clocks_ms[2] < 40.0  # decided on agent 1's message (delivered a round at a time: >= 80 ms)
