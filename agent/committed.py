@@ -20,8 +20,11 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
    same in every agent. The cluster's *leader* (its smallest id) solves one cooperative OCP for the whole
    cluster (the paper's local cooperative problem, with all weights 1), with every member inside its
    tube and at rest at the end, and the plans of the conflicting vehicles outside the cluster as hard
-   constraints: the new plans of the clusters ranked before it (smaller leader id), which it waits
-   for, and the committed plans of the others. Its plans are synchronized by construction: one
+   constraints: the new plans of the clusters ranked before it in this step, which it waits for, and the
+   committed plans of the others. The rank (:func:`cluster_schedule`) is the cluster's colour in the graph
+   of conflicting clusters; no chain of clusters that wait for each other is longer than
+   ``controller.committed_wait_depth``, and a cluster whose colour's turn it is not keeps its committed
+   plans for the step (status ``turn``). Its plans are synchronized by construction: one
    agent computed them and sends them to the members (``PHASE_CLUSTER``), so every copy is exact.
 3. The feasibility check (:meth:`CommittedAgent._verify`): each member's plan is the rollout of its
    inputs, ends at rest, keeps within its tube and keeps the safety distance (or, to a vehicle already
@@ -36,9 +39,9 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
 So no step of any agent can break the invariant, whatever the solver does: collisions are excluded
 by construction (at the 0.2 s samples, and within 5 mm on the straight lines between them, with the
 model as the plant), and a decision persists: a vehicle that committed to pass first stays in the others'
-constraints at the next step. An agent waits for at most the clusters it conflicts with, so its
-rounds per step are bounded by how many vehicles are near it, not by N; nothing is flooded through
-the graph.
+constraints at the next step. An agent waits for at most the clusters it conflicts with, and those for
+theirs, through a chain of at most ``controller.committed_wait_depth`` clusters, so its rounds per step
+do not grow with N; nothing is flooded through the graph.
 
 A vehicle at rest at its goal is *parked*: it keeps standing (status ``at goal``) and is no
 cluster's member, so no cooperative plan pushes it past its goal, which forward driving could not
@@ -177,6 +180,34 @@ def greedy_colouring(adj: dict[int, tuple[int, ...]], vertices: list[int]) -> di
         used = {colour[q] for q in adj.get(v, ()) if q in colour}
         colour[v] = next(c for c in range(len(vertices) + 1) if c not in used)
     return colour
+
+
+def cluster_schedule(groups: list[tuple[int, ...]], adj: dict[int, tuple[int, ...]], step: int,
+                     depth: int) -> dict[int, int | None]:
+    """This step's wait order of the clusters ``groups`` (sorted, in leader order): leader -> rank (a cluster waits
+    for the new plans of the conflicting clusters of smaller rank, and plans against the committed plans of the
+    others) or None (it keeps its committed plans in this step). With ``depth`` 0, the rank is the leader order.
+    Otherwise the clusters that conflict are coloured (greedy, in leader order) and the rank is the colour: a
+    component of the cluster graph with at most ``depth`` colours plans every step; one with C > ``depth`` colours
+    plans ``depth`` consecutive colours per step, from ``step mod C`` on, and holds the others. So no chain of
+    clusters that wait for each other is longer than ``depth`` (the colours along a chain grow), and every cluster
+    plans in ``depth`` of every C steps. Every agent that knows the same clusters derives the same."""
+    if depth <= 0:
+        return {g[0]: rank for rank, g in enumerate(groups)}
+    leader_of = {q: g[0] for g in groups for q in g}
+    cadj = {g[0]: tuple(sorted({leader_of[q] for j in g for q in adj.get(j, ())
+                                if q in leader_of and leader_of[q] != g[0]})) for g in groups}
+    colour = greedy_colouring(cadj, list(cadj))
+    out: dict[int, int | None] = {}
+    for leader in cadj:
+        if leader in out:
+            continue
+        component = _grow({leader}, [leader], cadj, set(cadj), len(cadj))
+        colours = 1 + max(colour[c] for c in component)
+        for c in component:
+            rank = (colour[c] - step) % colours if colours > depth else colour[c]
+            out[c] = rank if rank < depth else None
+    return out
 
 
 def _grow(group: set[int], frontier: list[int], adj: dict[int, tuple[int, ...]], allowed: set[int],
@@ -429,10 +460,7 @@ class CommittedAgent(SingleVehicleAgent):
         planners = [q for q in s.committed if s.controlled[q] and q not in s.parked]
         cc = self.cfg.controller
         groups = clusters(s.conflicts, planners, cc.committed_cluster_max, cc.committed_component_max)
-        leader_of = {q: g[0] for g in groups for q in g}
-        s.cluster = next((g for g in groups if self.id in g), (self.id,))
-        s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ())
-                                 if q not in s.cluster and q in leader_of and leader_of[q] < s.leader}))
+        self._order(groups)
         # taking turns: after a deadline miss in it, a conflict component re-plans one colour class of its
         # conflict graph per step (vehicles that do not conflict may re-plan at once), each vehicle alone
         # against everyone's committed plans; nobody waits for anybody
@@ -457,6 +485,20 @@ class CommittedAgent(SingleVehicleAgent):
             else:
                 colour = greedy_colouring(s.conflicts, component)
                 s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
+
+    def _order(self, groups: list[tuple[int, ...]]) -> None:
+        """My cluster of ``groups`` and the conflicting vehicles of the clusters it waits for in this step
+        (:func:`cluster_schedule`), or no cluster (``moving`` False) if it is not its turn to re-plan."""
+        s = self.s
+        leader_of = {q: g[0] for g in groups for q in g}
+        s.cluster = next((g for g in groups if self.id in g), (self.id,))
+        rank = cluster_schedule(groups, s.conflicts, s.step, self.cfg.controller.committed_wait_depth)
+        mine = rank.get(s.leader, 0)
+        if mine is None:  # not my cluster's turn: it keeps its committed plans
+            s.cluster, s.higher, s.moving = (self.id,), (), False
+            return
+        s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ()) if q not in s.cluster
+                                 and q in leader_of and rank[leader_of[q]] is not None and rank[leader_of[q]] < mine}))
 
     def _broken_group(self, first: int, broken: list[tuple[int, int]]) -> tuple[int, ...]:
         """``first`` and the vehicles it is broken with (through broken pairs), at most committed_cluster_max."""

@@ -101,6 +101,12 @@ class ControllerConfig:
     committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss (a message waited for in vain), the "
                                     "agent's conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
+    committed_wait_depth: int = _f(0, "clusters", "committed: 0: a cluster waits for the new plans of the conflicting "
+                                   "clusters with a smaller leader (chains grow with the fleet); D > 0: clusters wait in "
+                                   "the order of their colours in the graph of conflicting clusters, no chain is longer "
+                                   "than D clusters, and a component with more colours re-plans D of them per step, in "
+                                   "turn (the others keep their committed plans): rounds that do not grow with the "
+                                   "fleet, at a cost in reach (docs/results.md §20)", lo=0, hi=100)
     committed_copies: int = _f(2, "1", "committed: every commit and cluster message is sent this many times (a lost copy "
                                "costs nothing while another arrives)", lo=1, hi=5)
     committed_resend_copies: int = _f(4, "1", "committed: every request for a lost commit and every answer to it is sent "

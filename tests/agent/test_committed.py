@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from agent.committed import (
     CommittedAgent,
+    cluster_schedule,
     clusters,
     conflict_graph,
     conflict_threshold_m,
@@ -20,7 +21,7 @@ from common.families import family_scenario
 from common.geometry import min_distance_between_samples
 from common.model import SPEED, VehicleModel
 from common.nodes import Node
-from common.scenario import Scenario
+from common.scenario import Scenario, formation
 from deploy.inprocess import simulate
 from lab_sim.core import LabCore
 
@@ -80,6 +81,81 @@ def test_a_component_up_to_the_whole_size_is_one_cluster_and_a_larger_one_is_spl
             assert set(g) == component
         else:
             assert len(g) <= size and set(g) <= component
+
+
+def _waits(groups, adj, rank):
+    """(waiting leader, leader waited for): the clusters conflict, both plan, and the second ranks before the first."""
+    leader_of = {q: g[0] for g in groups for q in g}
+    return {(g[0], leader_of[q]) for g in groups for j in g for q in adj[j]
+            if leader_of[q] != g[0] and rank[g[0]] is not None and rank[leader_of[q]] is not None
+            and rank[leader_of[q]] < rank[g[0]]}
+
+
+def _longest_chain(leaders, waits) -> int:
+    """Clusters on the longest chain of waits (1: nobody waits)."""
+    length: dict[int, int] = {}
+
+    def chain(c):
+        if c not in length:
+            length[c] = 1 + max((chain(h) for w, h in waits if w == c), default=0)
+        return length[c]
+    return max((chain(c) for c in leaders), default=0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(graphs(), st.integers(1, 4), st.integers(1, 3), st.integers(0, 50))
+def test_no_chain_of_waiting_clusters_is_longer_than_the_depth_and_every_cluster_gets_its_turns(adj, size, depth, step):
+    groups = clusters(adj, list(adj), size)
+    leaders = [g[0] for g in groups]
+    for k in range(step, step + len(groups) + 1):
+        rank = cluster_schedule(groups, adj, k, depth)
+        assert set(rank) == set(leaders)
+        assert _longest_chain(leaders, _waits(groups, adj, rank)) <= depth
+    # a cluster that conflicts with no other plans every step; every cluster plans in `depth` of any C steps
+    # (C <= the number of clusters), so in at least min(depth, ...) of any len(groups) consecutive ones
+    plans = {c: 0 for c in leaders}
+    for k in range(step, step + len(groups)):
+        for c, r in cluster_schedule(groups, adj, k, depth).items():
+            plans[c] += r is not None
+    assert all(n >= min(depth, len(groups)) for n in plans.values())
+    # clusters that conflict never share a rank (one of them waits for the other) and nothing waits in a cycle
+    leader_of = {q: g[0] for g in groups for q in g}
+    rank = cluster_schedule(groups, adj, step, depth)
+    assert all(rank[leader_of[a]] != rank[leader_of[b]] or rank[leader_of[a]] is None
+               for a in adj for b in adj[a] if leader_of[a] != leader_of[b])
+
+
+@settings(max_examples=100, deadline=None)
+@given(graphs(), st.integers(1, 4), st.integers(0, 50))
+def test_without_a_depth_every_cluster_plans_and_waits_for_the_conflicting_ones_with_a_smaller_leader(adj, size, step):
+    groups = clusters(adj, list(adj), size)
+    rank = cluster_schedule(groups, adj, step, 0)
+    assert all(r is not None for r in rank.values())
+    leader_of = {q: g[0] for g in groups for q in g}
+    conflicting = {(leader_of[a], leader_of[b]) for a in adj for b in adj[a] if leader_of[a] != leader_of[b]}
+    assert _waits(groups, adj, rank) == {(w, h) for w, h in conflicting if h < w}
+
+
+def test_a_chain_of_three_clusters_with_depth_two_holds_one_of_them_in_turn():
+    # clusters {0, 1}, {2, 3}, {4, 5}: 1 conflicts with 2, 3 with 4 (cluster size 2)
+    adj = {0: (1,), 1: (0, 2), 2: (1, 3), 3: (2, 4), 4: (3, 5), 5: (4,)}
+    groups = clusters(adj, list(adj), 2)
+    assert groups == [(0, 1), (2, 3), (4, 5)]
+    assert cluster_schedule(groups, adj, 0, 0) == {0: 0, 2: 1, 4: 2}  # no limit: a chain of three
+    assert cluster_schedule(groups, adj, 0, 2) == {0: 0, 2: 1, 4: 0}  # two colours: all plan, two rounds
+    adj3 = {**adj, 0: (1, 4), 4: (3, 5, 0)}  # 0 conflicts with 4 too: three colours
+    assert [cluster_schedule(groups, adj3, k, 2) for k in range(3)] == [
+        {0: 0, 2: 1, 4: None}, {0: None, 2: 0, 4: 1}, {0: 1, 2: None, 4: 0}]
+
+
+@pytest.mark.parametrize("depth, rounds", [(0, 4), (1, 2)])
+def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth, rounds):
+    # the formation of 16 starts with chains of two clusters that wait for each other (4 rounds: leader, member,
+    # next leader, its member); one cluster per chain: 2 rounds, the others keep their plans in turn
+    cfg = build_config({}, ["sim.duration_s=2", f"controller.committed_wait_depth={depth}", "sim.timing=ideal"])
+    out = simulate(formation(16, 1, cfg), cfg, "scdmpc")
+    assert out.summary["sync_rounds_max"] == rounds
+    assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
 
 
 @settings(max_examples=100, deadline=None)
