@@ -21,10 +21,11 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
    cluster (the paper's local cooperative problem, with all weights 1), with every member inside its
    tube and at rest at the end, and the plans of the conflicting vehicles outside the cluster as hard
    constraints: the new plans of the clusters ranked before it in this step, which it waits for, and the
-   committed plans of the others. The rank (:func:`cluster_schedule`) is the cluster's colour in the graph
-   of conflicting clusters; no chain of clusters that wait for each other is longer than
-   ``controller.committed_wait_depth``, and a cluster whose colour's turn it is not keeps its committed
-   plans for the step (status ``turn``). Its plans are synchronized by construction: one
+   committed plans of the others. The rank (:func:`cluster_schedule`) is the leader order (smaller leader
+   id first); with ``controller.committed_wait_depth`` D > 0 it is the cluster's colour in the graph of
+   conflicting clusters, no chain of clusters that wait for each other is longer than D, and a cluster
+   whose colour's turn it is not keeps its committed plans for the step (status ``turn``). Its plans are
+   synchronized by construction: one
    agent computed them and sends them to the members (``PHASE_CLUSTER``), so every copy is exact.
 3. The feasibility check (:meth:`CommittedAgent._verify`): each member's plan is the rollout of its
    inputs, ends at rest, keeps within its tube and keeps the safety distance (or, to a vehicle already
@@ -40,8 +41,9 @@ So no step of any agent can break the invariant, whatever the solver does: colli
 by construction (at the 0.2 s samples, and within 5 mm on the straight lines between them, with the
 model as the plant), and a decision persists: a vehicle that committed to pass first stays in the others'
 constraints at the next step. An agent waits for at most the clusters it conflicts with, and those for
-theirs, through a chain of at most ``controller.committed_wait_depth`` clusters, so its rounds per step
-do not grow with N; nothing is flooded through the graph.
+theirs: a chain as long as the conflicts are dense (up to 3 clusters, 6 rounds, in the formation of 16),
+or at most ``controller.committed_wait_depth`` clusters if that is set; nothing is flooded through the
+graph.
 
 A vehicle at rest at its goal is *parked*: it keeps standing (status ``at goal``) and is no
 cluster's member, so no cooperative plan pushes it past its goal, which forward driving could not
