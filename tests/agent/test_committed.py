@@ -118,6 +118,8 @@ def test_no_chain_of_waiting_clusters_is_longer_than_the_depth_and_every_cluster
         for c, r in cluster_schedule(groups, adj, k, depth).items():
             plans[c] += r is not None
     assert all(n >= min(depth, len(groups)) for n in plans.values())
+    conflicting = {leader for w, h in _waits(groups, adj, cluster_schedule(groups, adj, 0, 0)) for leader in (w, h)}
+    assert all(plans[c] == len(groups) for c in leaders if c not in conflicting)
     # clusters that conflict never share a rank (one of them waits for the other) and nothing waits in a cycle
     leader_of = {q: g[0] for g in groups for q in g}
     rank = cluster_schedule(groups, adj, step, depth)
