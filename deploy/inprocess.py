@@ -77,12 +77,16 @@ class InProcessBus:
         clock = [0] * len(self.controllers)
         queue: list[tuple[int, int, bytes]] = []  # (virtual send time [ns], order, encoded message)
         order = itertools.count()
+
+        def send(sent_ns: int, msgs: list[PlanMessage]) -> None:
+            for m in msgs:
+                heapq.heappush(queue, (sent_ns, next(order), codec.encode(m)))
+
         for k, c in enumerate(self.controllers):
             t0 = time.perf_counter_ns()
             out = c.begin_step(codec.decode(payload, VehicleStates))
             clock[k] += time.perf_counter_ns() - t0
-            for m in out:
-                heapq.heappush(queue, (clock[k], next(order), codec.encode(m)))
+            send(clock[k], out)
         while queue:
             stamp, _, raw = heapq.heappop(queue)
             msg = codec.decode(raw, PlanMessage)
@@ -93,15 +97,13 @@ class InProcessBus:
                     continue
                 c = self.controllers[k]
                 if c.result is not None:  # decided: it keeps the message for later steps, answers at once
-                    for m in c.receive(msg):
-                        heapq.heappush(queue, (stamp, next(order), codec.encode(m)))
+                    send(stamp, c.receive(msg))
                     continue
                 clock[k] = max(clock[k], stamp)
                 t0 = time.perf_counter_ns()
                 out = c.receive(msg) + c.advance()
                 clock[k] += time.perf_counter_ns() - t0
-                for m in out:
-                    heapq.heappush(queue, (clock[k], next(order), codec.encode(m)))
+                send(clock[k], out)
         stalled = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
         if stalled:
             raise ProtocolError(f"step {states_msg.step}: protocol stalled, agents waiting for {stalled}")
