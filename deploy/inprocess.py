@@ -35,7 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller, StepResult, answer_deadline_ns, end_superseded, is_new_state_list
+from agent.controller import (
+    Controller,
+    StepResult,
+    advances_on,
+    answer_deadline_ns,
+    end_superseded,
+    is_new_state_list,
+)
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
@@ -177,11 +184,12 @@ class TimedBus:
                 self._push(deadline, "tick", k, msg.step)
         elif kind == "plan":
             self.relay.delivered(item, due)
-            out += c.receive(codec.decode(item.payload, PlanMessage))  # an answer (a commit asked for again)
-            if not status.decided:
+            msg = codec.decode(item.payload, PlanMessage)
+            out += c.receive(msg)  # an answer (a commit asked for again)
+            if advances_on(c.status(), msg):  # as the agent's shell: only a message that can let its step advance
                 out += c.advance(start)
             elif not out:
-                return  # kept for later steps; nothing to do now
+                return  # kept for later steps, or one of an older step; nothing to do now
         else:  # the deadline of step ``item``
             if status.decided or status.step != item:
                 return

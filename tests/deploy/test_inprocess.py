@@ -1,15 +1,18 @@
 """Closed-loop behaviour: head-on encounter, CMPC vs SCDMPC agreement, a small formation run."""
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from agent.controller import Status
+from common import codec
 from common.config import build_config
 from common.messages import PHASE_COMMIT, PlanMessage, VehicleStates
 from common.nodes import Node
 from common.scenario import Scenario, formation
-from deploy.inprocess import InProcessBus, simulate
+from deploy.inprocess import InProcessBus, TimedBus, simulate
 
 
 def _head_on(cfg):
@@ -196,3 +199,41 @@ def test_an_agents_virtual_time_waits_for_the_messages_it_needs_not_for_every_me
     assert results == ["decided"] * 3 and sorted(waiting.got) == [0, 1]  # it got both
     assert clocks_ms[0] >= 80.0
     assert clocks_ms[2] < 40.0  # decided on agent 1's message (delivered a round at a time: >= 80 ms)
+
+
+class _Undecided:
+    """A controller whose step ``step`` stays undecided; it records what it receives and when it is advanced."""
+
+    solver_effort = 0.0
+
+    def __init__(self, i: int, step: int):
+        self.node, self.vehicles, self.step, self.result = Node.agent(i), (i,), step, None
+        self.got, self.advanced = [], []
+
+    def status(self):
+        return Status(step=self.step, decided=False, phase="sync", round=0, outer=0, neighbours=(0,), waiting_for=(0,))
+
+    def receive(self, msg):
+        self.got.append(msg.step)
+        return []
+
+    def advance(self, now_ns=None):
+        self.advanced.append(now_ns)
+        return []
+
+
+def test_the_modelled_bus_advances_a_controller_only_on_messages_that_can_let_its_step_advance():
+    # as the agent's shell (agent.controller.advances_on): a message of its step or of the step before advances
+    # it; one of an older step (overtaken on a jittery link) is kept and charges no computation
+    cfg = build_config()
+    ctrl = _Undecided(1, step=5)
+    bus = TimedBus([ctrl], SimpleNamespace(plant=SimpleNamespace(states=np.zeros((2, 5)))), cfg)  # type: ignore[arg-type]
+    for step in (3, 4, 5):
+        msg = PlanMessage(sender=0, step=step, outer=0, round=0, phase=PHASE_COMMIT, vehicle_ids=np.array([0, 1]),
+                          plans=np.zeros((1, 2, 5)), final=True)
+        (d,) = bus.relay.fabric(0, [1], 2, codec.encode(msg), 1000 * step, 1000 * step)
+        bus._push(d.due_ns, "plan", 0, d)
+    bus.run_until(10**12)
+    assert ctrl.got == [3, 4, 5]  # every message is taken
+    assert len(ctrl.advanced) == 2  # the step's own and the previous step's, not step 3's
+    assert bus.compute_ns[0] == 2 * round(cfg.sim.compute_base_ms * 1e6)  # two activations charged
