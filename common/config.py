@@ -130,8 +130,9 @@ class ControllerConfig:
     committed_cluster_max: int = _f(6, "vehicles", "committed: conflicting vehicles are planned together in clusters (one "
                                     "cooperative OCP, solved by the cluster's smallest id); a conflict component larger "
                                     "than committed_component_max is split into clusters of at most this many", lo=1, hi=12)
-    committed_component_max: int = _f(8, "vehicles", "committed: a conflict component of at most this many vehicles is one "
-                                      "cluster (a dense conflict split in two can park both halves)", lo=1, hi=12)
+    committed_component_max: int = _f(12, "vehicles", "committed: a conflict component of at most this many vehicles is one "
+                                      "cluster (a dense conflict split in two can park both halves: the swaps of 9-12)",
+                                      lo=1, hi=12)
     dynamics_tolerance_m: float = _f(0.05, "m", "synchronized plan vs rollout of its inputs (safety is checked on the rollout)", lo=0.0)
     deadline_fraction: float = _f(0.9, "1", "real time: an agent answers within this fraction of dt_s from the state list's send time, less its WiFi delay (assumed the same back)", lo=0.05, hi=1.0)
 

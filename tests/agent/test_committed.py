@@ -160,6 +160,17 @@ def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth,
     assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
 
 
+@pytest.mark.slow
+def test_a_dense_swap_of_nine_is_planned_as_one_cluster_and_reaches_every_goal():
+    # all nine paths cross in the middle: split into clusters of 6 and 3 (the former component limit of 8), the two
+    # halves each planned against the other's committed plans and parked all nine there for the rest of the run
+    # (seed 1: 0 of 9 at their goals); as one cluster, all reach
+    cfg = build_config({}, ["sim.duration_s=25", "sim.timing=ideal"])
+    s = simulate(family_scenario("swap", 9, 1, cfg), cfg, "scdmpc").summary
+    assert s["reached_formation"] and s["deadlocks"] == 0
+    assert s["collisions"] == 0 and s["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.floats(0.0, 2.0), st.floats(-np.pi, np.pi))
 def test_two_standing_vehicles_conflict_exactly_when_closer_than_the_threshold(d, angle):
