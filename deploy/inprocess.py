@@ -108,7 +108,9 @@ class InProcessBus:
                     continue
                 clock[k] = max(clock[k], stamp)
                 t0 = time.perf_counter_ns()
-                out = c.receive(msg) + c.advance()
+                out = c.receive(msg)
+                if advances_on(c.status(), msg):  # as the agent's shell and the modelled bus
+                    out += c.advance()
                 clock[k] += time.perf_counter_ns() - t0
                 send(clock[k], out)
         stalled = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}

@@ -171,6 +171,7 @@ class _Timed:
         self.result, self.got = None, []
 
     def begin_step(self, states, deadline_ns=None):
+        self.step = states.step
         until = time.perf_counter() + self.work_s
         while time.perf_counter() < until:  # busy: the bus times the controller's own work
             pass
@@ -184,6 +185,10 @@ class _Timed:
     def receive(self, msg):
         self.got.append(msg.sender)
         return []
+
+    def status(self):
+        return Status(step=self.step, decided=self.result is not None, phase="commit", round=0, outer=0,
+                      neighbours=(), waiting_for=())
 
     def advance(self, now_ns=None):
         if self.result is None and self.waits_for in self.got:
