@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -114,10 +115,14 @@ def stands(plans: np.ndarray) -> np.ndarray:
 def shifted_committed(plan: np.ndarray, periods: int = 1) -> np.ndarray:
     """A plan (T+1, 5) that ends at rest, ``periods`` periods later: the first states dropped, the last
     repeated at a standstill."""
-    last = plan[-1].copy()
-    last[SPEED] = 0.0
-    k = min(max(periods, 0), len(plan))
-    return np.vstack([plan[k:], np.repeat(last[None], k, axis=0)])
+    n = len(plan)
+    k = min(max(periods, 0), n)
+    out = np.empty(plan.shape)
+    out[:n - k] = plan[k:]
+    if k:
+        out[n - k:] = plan[-1]
+        out[n - k:, SPEED] = 0.0
+    return out
 
 
 def conflict_threshold_m(cfg: Config) -> float:
@@ -135,15 +140,27 @@ def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int
     if len(ids) < 2:
         return {j: () for j in ids}
     # sampled distances bound the between-sample ones from above; look closer only at near pairs
-    sampled = np.hypot(*(xy[:, None] - xy[None]).transpose(3, 0, 1, 2)).min(axis=2)
+    pair_a, pair_b = _pairs(len(ids))  # (a, b), a < b, in order
+    apart = xy[pair_a] - xy[pair_b]
+    sampled = np.hypot(apart[..., 0], apart[..., 1]).min(axis=1)
     step_m = float(np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).max()) if xy.shape[1] > 1 else 0.0
-    near_a, near_b = np.nonzero(np.triu(sampled < threshold_m + step_m, k=1))  # in (a, b) order
+    near = np.flatnonzero(sampled < threshold_m + step_m)
+    near_a, near_b = pair_a[near], pair_b[near]
     if len(near_a):
         close = min_distances_between_samples(xy[near_a], xy[near_b]) < threshold_m
         for a, b in zip(near_a[close].tolist(), near_b[close].tolist()):
             adj[ids[a]].append(ids[b])
             adj[ids[b]].append(ids[a])
     return {j: tuple(v) for j, v in adj.items()}
+
+
+@lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The index pairs (a, b) of n things with a < b, in row order (kept: read only)."""
+    a, b = np.triu_indices(n, k=1)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
 
 
 def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int,
@@ -279,7 +296,7 @@ class CommittedAgent(SingleVehicleAgent):
 
     # -- the Controller interface -----------------------------------------------------------
     def neighbours_at(self, states_msg: VehicleStates) -> tuple[int, ...]:
-        return self._within(np.asarray(states_msg.states, dtype=float), self.hearing_m)
+        return self._within(np.asarray(states_msg.states, dtype=float), self.hearing_m)[0]
 
     def begin_step(self, states_msg: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]:
         """Start a step: committed plans, conflicts, clusters; plans at once if nothing is to be waited for."""
@@ -288,10 +305,10 @@ class CommittedAgent(SingleVehicleAgent):
         states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
         self.refs.update(states, states_msg.sim_time_ns * 1e-9)
+        in_range, recipients = self._within(states, self.hearing_m, self.sending_m)
         self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,
-                            states=states, controlled=states_msg.controlled_mask(),
-                            in_range=self._within(states, self.hearing_m),
-                            recipients=self._within(states, self.sending_m),
+                            states=states, controlled=states_msg.controlled_mask(), in_range=in_range,
+                            recipients=recipients,
                             command_steps=self._command_steps(states_msg))
         self._classify()
         for msg in self._early.pop(self.s.step, []):
@@ -426,9 +443,10 @@ class CommittedAgent(SingleVehicleAgent):
             return () if s.plans_msg is not None else (s.leader,)
         return tuple(q for q in s.higher if q not in s.inbox)
 
-    def _within(self, states: np.ndarray, radius_m: float) -> tuple[int, ...]:
-        d = np.hypot(*(states[:, :2] - states[self.id, :2]).T)
-        return tuple(int(q) for q in np.flatnonzero(d < radius_m) if q != self.id)
+    def _within(self, states: np.ndarray, *radii_m: float) -> list[tuple[int, ...]]:
+        """The other vehicles nearer than each radius."""
+        d = np.hypot(*(states[:, :2] - states[self.id, :2]).T).tolist()
+        return [tuple(q for q, dq in enumerate(d) if dq < r and q != self.id) for r in radii_m]
 
     def _classify(self) -> None:
         """Committed plans (missing and void ones), the conflict graph, my cluster and whom it waits for."""
@@ -696,7 +714,7 @@ class CommittedAgent(SingleVehicleAgent):
         at rest, keeps within its tube, and keeps the safety distance to every other member's new plan and to
         every plan of :meth:`_constraints` (over its length)."""
         cc = self.cfg.controller
-        if not np.all(np.isfinite(plans)) or np.abs(plans[:, -1, SPEED]).max() > 1e-9:
+        if not np.isfinite(plans).all() or np.abs(plans[:, -1, SPEED]).max() > 1e-9:
             return False
         if np.abs(plans[:, 1, SPEED:STEER + 1] - mine[:, 1, SPEED:STEER + 1]).max() > 1e-9:
             return False
@@ -704,19 +722,17 @@ class CommittedAgent(SingleVehicleAgent):
             return False
 
         # the first period is the committed plan's (checked when it was committed): from sample 2 on, and between
-        # the samples from 1 on; a plan cut to a window: over the window only. The members' new plans have one
-        # length: their pairs are checked at once
-        m = len(members)
-        pairs = [(a, b) for a in range(m) for b in range(a + 1, m)]
-        if pairs and not self._keep_apart(plans[[a for a, _ in pairs]], plans[[b for _, b in pairs]]):
-            return False
-        by_length: dict[int, list[tuple[int, np.ndarray]]] = {}  # the outside plans, by their length (<= the members')
+        # the samples from 1 on; a plan cut to a window: over the window only. Checked at once by length (<= the
+        # members'): the members' pairs and the outside plans
+        full = plans.shape[1]
+        by_length: dict[int, list[tuple[int, np.ndarray]]] = {full: [(a, plans[b]) for a in range(len(members))
+                                                                     for b in range(a + 1, len(members))]}
         for a, j in enumerate(members):
             for q, p in others:
                 if q != j:
-                    by_length.setdefault(min(len(p), plans.shape[1]), []).append((a, p))
+                    by_length.setdefault(min(len(p), full), []).append((a, p))
         return all(self._keep_apart(plans[[a for a, _ in group], :k], np.array([p[:k] for _, p in group]))
-                   for k, group in by_length.items())
+                   for k, group in by_length.items() if group)
 
     def _keep_apart(self, new: np.ndarray, other: np.ndarray) -> bool:
         """Plans new (P, k, >=2) keep the safety distance to plans other (P, k, >=2) of the same length k, at the

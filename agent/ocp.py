@@ -43,6 +43,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -95,6 +96,34 @@ class OcpResult:
     work: float = 0.0
 
 
+class BufferedSolver:
+    """An NLP solver called on numpy memory through casadi's ``FunctionBuffer``: ``(x0, p, lbx, ubx) -> (x, f)``
+    with the constraint bounds fixed, and no conversion to and from casadi's matrices (0.1-0.3 ms a solve of a
+    4-vehicle OCP). Every input is given (a buffer's missing input is zero, not its default: the multipliers'
+    guesses are zero by default too). ``stats()``: the last call's (the buffer has its own memory: the
+    function's ``stats()`` is another call's)."""
+
+    def __init__(self, solver: ca.Function, n_w: int, lbg: np.ndarray, ubg: np.ndarray):
+        self._buf, self._eval = solver.buffer()
+        self._x, self._f = np.zeros(n_w), np.zeros(1)
+        self._bounds = [np.ascontiguousarray(b, dtype=float).ravel() for b in (lbg, ubg)]
+        self._args: list[np.ndarray] = []
+        self._buf.set_res(0, memoryview(self._x))
+        self._buf.set_res(1, memoryview(self._f))
+        for i, b in enumerate(self._bounds):
+            self._buf.set_arg(4 + i, memoryview(b))
+
+    def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> tuple[np.ndarray, float]:
+        self._args = [np.ascontiguousarray(a, dtype=float).ravel() for a in (x0, p, lbx, ubx)]  # alive while it runs
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        self._eval()
+        return self._x.copy(), float(self._f[0])
+
+    def stats(self) -> dict[str, Any]:
+        return self._buf.stats()
+
+
 class MultiVehicleOcp:
     """OCP over ``n_vehicles`` coupled vehicles; see the module docstring for the formulation."""
 
@@ -137,6 +166,7 @@ class MultiVehicleOcp:
                 self.source.remember(descriptor, {"lbw": self._lbw, "ubw": self._ubw, "lbg": self._lbg, "ubg": self._ubg})
         self._index_maps()
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
+        self._call: BufferedSolver | None = None  # the solver on numpy memory, made at the first solve
 
     # -- construction -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -439,16 +469,17 @@ class MultiVehicleOcp:
         x0[self._u_index] = np.transpose(warm_states[:, 1:, SPEED:STEER + 1], (1, 0, 2))
         lbw, ubw = self._bounds(z0, hard, stop_at_end, first_inputs)
         x0 = np.clip(x0, lbw, ubw)
+        if self._call is None:
+            self._call = BufferedSolver(self._solver, self.n_w, self._lbg, self._ubg)
         t0 = time.perf_counter()
-        sol = self._solver(x0=x0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
+        xs, cost = self._call(x0, p, lbw, ubw)
         dt = time.perf_counter() - t0
         if self.solve_times_s is not None:
             self.solve_times_s.append(dt)
-        stats = self._solver.stats()
-        xs = np.asarray(sol["x"]).ravel()
+        stats = self._call.stats()
         states = np.transpose(xs[self._z_index], (1, 0, 2)).copy()
         states[:, 0, :] = z0
         return OcpResult(states=states, success=bool(stats.get("success", False)),
                          status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
-                         solve_time_s=dt, cost=float(sol["f"]),
+                         solve_time_s=dt, cost=cost,
                          work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])

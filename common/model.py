@@ -114,9 +114,15 @@ class VehicleModel:
         for trig in (np.cos, np.sin):
             k1, k2, k4 = speed * trig(start + beta), speed * trig(half + beta), speed * trig(full + beta)
             steps.append(h / 6 * (k1 + 2 * k2 + 2 * k2 + k4))
-        pick = slice(substeps, None, substeps)  # the period boundaries
         out = np.empty((m, k_steps + 1, STATE_DIM))
         out[:, 0] = z0
+        if k_steps * substeps == 1:  # one step (a pose moved on by its age): the sums are one addition
+            out[:, 1, 0] = z0[:, 0] + steps[0][:, 0]
+            out[:, 1, 1] = z0[:, 1] + steps[1][:, 0]
+            out[:, 1, 2] = yaw[:, 1]
+            out[:, 1, 3:] = inputs[:, 0]
+            return out
+        pick = slice(substeps, None, substeps)  # the period boundaries
         out[:, 1:, 0] = np.add.accumulate(np.concatenate([z0[:, 0:1], steps[0]], axis=1), axis=1)[:, pick]
         out[:, 1:, 1] = np.add.accumulate(np.concatenate([z0[:, 1:2], steps[1]], axis=1), axis=1)[:, pick]
         out[:, 1:, 2] = yaw[:, pick]

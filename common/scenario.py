@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,18 +43,22 @@ class ReferencePath:
         self.decel_mps2 = decel_mps2
         # continuous yaw along the path, so interpolation never crosses a 2 pi jump
         self.yaw = np.unwrap(self.points[:, 2])
+        self._s_list = self.s.tolist()  # for bisect: a search on a list costs a tenth of np.searchsorted's call
 
     def speed_at(self, s: np.ndarray | float, stop_s: float | None = None) -> np.ndarray:
         """Reference speed at arc length s, braking to stop at the goal (or at ``stop_s``)."""
         end = self.length_m if stop_s is None else stop_s
-        rest = np.clip(end - np.asarray(s, dtype=float), 0.0, None)
+        rest = np.maximum(end - np.asarray(s, dtype=float), 0.0)  # np.clip's call costs ten times as much
         return np.minimum(self.speed_mps, np.sqrt(2 * self.decel_mps2 * rest))
 
     def pose_at(self, s: np.ndarray | float) -> np.ndarray:
         """Interpolated [x, y, yaw] (..., 3) at arc length s (clipped to [0, L])."""
-        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length_m)
-        return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1]),
-                         np.interp(s, self.s, self.yaw)], axis=-1)
+        s = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self.length_m)
+        out = np.empty((*s.shape, 3))
+        out[..., 0] = np.interp(s, self.s, self.points[:, 0])
+        out[..., 1] = np.interp(s, self.s, self.points[:, 1])
+        out[..., 2] = np.interp(s, self.s, self.yaw)
+        return out
 
     def xy_at(self, s: float) -> tuple[float, float]:
         """The position [m] at arc length s (clipped to [0, L]): :meth:`pose_at`'s x and y, for one s."""
@@ -62,13 +67,12 @@ class ReferencePath:
 
     def project(self, xy: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
         """Arc length of the path point nearest to xy among points with s in [s_lo, s_hi]."""
-        i0 = int(np.searchsorted(self.s, s_lo, side="left"))
-        i1 = int(np.searchsorted(self.s, s_hi, side="right"))
-        i0 = min(max(i0, 0), len(self.s) - 1)
+        i0 = bisect.bisect_left(self._s_list, s_lo)
+        i1 = bisect.bisect_right(self._s_list, s_hi)
+        i0 = min(max(i0, 0), len(self._s_list) - 1)
         i1 = max(i1, i0 + 1)
         seg = self.points[i0:i1, :2]
-        k = int(np.argmin(((seg - xy) ** 2).sum(axis=1)))
-        return float(self.s[i0 + k])
+        return self._s_list[i0 + int(np.argmin(((seg - xy) ** 2).sum(axis=1)))]
 
     def distance_to(self, xy: np.ndarray) -> float:
         """Distance [m] from xy to the nearest point of the whole path."""
@@ -80,21 +84,22 @@ class ReferencePath:
         Progress advances along the speed profile (midpoint rule); yaw is continuous. ``stop_s``: the
         reference stops there instead of at the goal (braking at the same deceleration).
         """
-        s_k = np.empty(steps)
+        s_k, v_k = [0.0] * steps, [0.0] * (steps + 1)  # progress and speed at dt, 2 dt, ...; v_k[k]: at s_k[k - 1]
         s = s0
         length = self.length_m if stop_s is None else min(max(stop_s, s0), self.length_m)
-        v_ref, two_a = self.speed_mps, 2 * self.decel_mps2
-        for k in range(steps):  # scalar speed profile: v(s) = min(v_ref, sqrt(2 a (L - s)))
-            v0 = min(v_ref, math.sqrt(two_a * max(length - s, 0.0)))
-            s_mid = s + 0.5 * dt_s * v0
-            v_mid = min(v_ref, math.sqrt(two_a * max(length - s_mid, 0.0)))
+        v_ref, two_a, sqrt = self.speed_mps, 2 * self.decel_mps2, math.sqrt
+        v_k[0] = min(v_ref, sqrt(two_a * max(length - s, 0.0)))
+        for k in range(steps):  # scalar speed profile: v(s) = min(v_ref, sqrt(2 a (L - s))), as speed_at
+            s_mid = s + 0.5 * dt_s * v_k[k]
+            v_mid = min(v_ref, sqrt(two_a * max(length - s_mid, 0.0)))
             s = min(s + dt_s * v_mid, length)
             if length - s < 1e-3:
                 s = length
             s_k[k] = s
+            v_k[k + 1] = min(v_ref, sqrt(two_a * max(length - s, 0.0)))
         out = np.empty((steps, 4))
-        out[:, :3] = self.pose_at(s_k)
-        out[:, 3] = self.speed_at(s_k, length)
+        out[:, :3] = self.pose_at(np.array(s_k))
+        out[:, 3] = v_k[1:]
         return out
 
 
@@ -122,6 +127,17 @@ class ProgressTracker:
             self.s = self.path.project(np.asarray(xy), self.s - self.back_m, self.s + ahead)
         self.t_s = t_s
         return self.s
+
+    @property
+    def xy(self) -> np.ndarray:
+        """The position (2,) [m] on the path at the progress (the start before the first update): the last path point
+        at that arc length (the progress always is a path point's), which is exactly what :meth:`ReferencePath.xy_at`
+        interpolates there, without its cost."""
+        s = self.s or 0.0
+        j = bisect.bisect_right(self.path._s_list, s) - 1
+        if j < 0 or self.path._s_list[j] != s:
+            return np.array(self.path.xy_at(s))
+        return self.path.points[j, :2]
 
 
 @dataclass(frozen=True)
@@ -335,7 +351,7 @@ class FleetReferences:
         self.stop_s: dict[int, float] = {}
         self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
         self._moved_from: dict[int, float] = {}  # ... and from where
-        self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_near_goals`)
+        self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_gaps_ahead`)
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
@@ -367,14 +383,12 @@ class FleetReferences:
         for q, tr in enumerate(self.trackers):  # a vehicle that makes no progress is not waited for
             if q not in self._moved_at or (tr.s or 0.0) >= self._moved_from[q] + 0.05:
                 self._moved_at[q], self._moved_from[q] = t_s, tr.s or 0.0
-        first = [int(np.searchsorted(tr.path.s, (tr.s or 0.0) - 1e-9, side="left")) for tr in self.trackers]
-        rest = [tr.path.points[i::4, :2] for tr, i in zip(self.trackers, first)]  # every 4th point from the progress on
+        at = [bisect.bisect_left(tr.path._s_list, (tr.s or 0.0) - 1e-9) for tr in self.trackers]  # progress' point
         blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal is a side of a gap that q has yet to pass
         for q in range(n):
-            near = self._near_goals(q, clearance_m)[:, first[q]::4]
-            near = near[:, near.sum(axis=0) >= 2]  # the points of q's path within the clearance of a goal and of another
-            if len(rest[q]) and t_s - self._moved_at.get(q, t_s) <= patience_s:
-                blocks[:, q] = near.any(axis=1)
+            gaps = self._gaps_ahead(q, clearance_m)
+            if at[q] < gaps.shape[1] and t_s - self._moved_at.get(q, t_s) <= patience_s:
+                blocks[:, q] = gaps[:, at[q]]
         ids = np.arange(n)
         wait = blocks & ~(blocks.T & (ids[:, None] < ids[None]))
         edges = {j: set(np.flatnonzero(wait[j]).tolist()) for j in range(n) if wait[j].any()}
@@ -388,7 +402,8 @@ class FleetReferences:
             ahead = tr.path.points[tr.path.s >= s_j - 1e-9]
             near = np.zeros(len(ahead), dtype=bool)
             for q in qs:
-                near |= np.hypot(*(ahead[:, None, :2] - rest[q][None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
+                rest = self.trackers[q].path.points[at[q]::4, :2]  # every 4th point of q's path from its progress on
+                near |= np.hypot(*(ahead[:, None, :2] - rest[None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
             # the stretch up to the goal that is near the rest of the others' paths: j stops just before it, so that
             # where it waits does not narrow their way (where it drives before is ordinary traffic, which the OCP
             # resolves)
@@ -397,16 +412,21 @@ class FleetReferences:
             self.waits_for[j] = tuple(sorted(qs))
             self.stop_s[j] = max(s_j, first - back_m)
 
-    def _near_goals(self, q: int, clearance_m: float) -> np.ndarray:
-        """(N, K) bool: which of vehicle q's path points lie within ``clearance_m`` of each goal (never of q's own),
-        kept until q's path changes."""
+    def _gaps_ahead(self, q: int, clearance_m: float) -> np.ndarray:
+        """(N, K) bool: [j, i] whether one of every 4th point of vehicle q's path from point i on lies in a gap
+        beside j's goal (within ``clearance_m`` of j's goal, never q's own, and of another goal), kept until q's path
+        changes: what :meth:`_yield` asks of the rest of q's path, looked up."""
         path = self.trackers[q].path
         cached = self._near_cache.get(q)
         if cached is None or cached[0] is not path:
             goals = np.array([tr.path.points[-1, :2] for tr in self.trackers])
             near = np.hypot(*(path.points[None, :, :2] - goals[:, None]).transpose(2, 0, 1)) < clearance_m
             near[q] = False
-            cached = self._near_cache[q] = (path, near)
+            in_gap = near & (near.sum(axis=0) >= 2)
+            ahead = np.zeros_like(in_gap)
+            for r in range(4):  # from i on, every 4th: or-accumulated backwards over each residue class
+                ahead[:, r::4] = np.logical_or.accumulate(in_gap[:, r::4][:, ::-1], axis=1)[:, ::-1]
+            cached = self._near_cache[q] = (path, ahead)
         return cached[1]
 
     def _rested_beside_goal(self, j: int, state: np.ndarray, t_s: float) -> bool:
@@ -429,7 +449,7 @@ class FleetReferences:
         tr = self.trackers[j]
         goal = tr.path.points[-1, :3]
         lost = sc.replan_off_path_m > 0 and \
-            math.hypot(*(state[:2] - tr.path.xy_at(tr.s or 0.0))) > sc.replan_off_path_m
+            math.hypot(*(state[:2] - tr.xy)) > sc.replan_off_path_m
         if not lost and not self._rested_beside_goal(j, state, t_s):
             return False
         self._still_since[j] = None
