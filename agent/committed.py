@@ -139,19 +139,24 @@ def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int
     adj: dict[int, list[int]] = {j: [] for j in ids}
     if len(ids) < 2:
         return {j: () for j in ids}
-    # sampled distances bound the between-sample ones from above; look closer only at near pairs
-    pair_a, pair_b = _pairs(len(ids))  # (a, b), a < b, in order
-    apart = xy[pair_a] - xy[pair_b]
-    sampled = np.hypot(apart[..., 0], apart[..., 1]).min(axis=1)
-    step_m = float(np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).max()) if xy.shape[1] > 1 else 0.0
-    near = np.flatnonzero(sampled < threshold_m + step_m)
-    near_a, near_b = pair_a[near], pair_b[near]
+    near_a, near_b = _pairs(len(ids))  # (a, b), a < b, in order
+    if len(near_a) > PREFILTER_PAIRS:
+        # the sampled distances less the longest step bound the between-sample ones from below: look closer only
+        # at the pairs that can come near (for a few pairs, the filter costs more than it saves)
+        apart = xy[near_a] - xy[near_b]
+        sampled = np.hypot(apart[..., 0], apart[..., 1]).min(axis=1)
+        step_m = float(np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1)).max()) if xy.shape[1] > 1 else 0.0
+        near = np.flatnonzero(sampled < threshold_m + step_m)
+        near_a, near_b = near_a[near], near_b[near]
     if len(near_a):
         close = min_distances_between_samples(xy[near_a], xy[near_b]) < threshold_m
         for a, b in zip(near_a[close].tolist(), near_b[close].tolist()):
             adj[ids[a]].append(ids[b])
             adj[ids[b]].append(ids[a])
     return {j: tuple(v) for j, v in adj.items()}
+
+
+PREFILTER_PAIRS = 15  # conflict_graph: more pairs than this (6 or more plans) are filtered by their sampled distances
 
 
 @lru_cache(maxsize=64)
@@ -161,6 +166,17 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     a.setflags(write=False)
     b.setflags(write=False)
     return a, b
+
+
+@lru_cache(maxsize=256)
+def _others(m: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (rows (m, 1), columns (m, m - 1 + k)) that pick, in row j of an (m, m + k) array, every
+    column but j (kept: read only)."""
+    columns = np.array([[q for q in range(m + k) if q != j] for j in range(m)], dtype=int).reshape(m, -1)
+    rows = np.arange(m)[:, None]
+    columns.setflags(write=False)
+    rows.setflags(write=False)
+    return rows, columns
 
 
 def clusters(adj: dict[int, tuple[int, ...]], members: list[int], max_size: int,
@@ -654,7 +670,8 @@ class CommittedAgent(SingleVehicleAgent):
             return np.zeros(len(a))
         gap = np.hypot(*(a[:, 2:k, :2] - b[:, 2:k, :2]).transpose(2, 0, 1)).min(axis=1)
         standing = stands(a[:, :k]) & stands(b[:, :k])
-        return np.clip(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0, cc.safety_margin_m)
+        return np.minimum(np.maximum(gap - cc.safety_distance_m - np.where(standing, 0.0, SAFETY_SLACK_M), 0.0),
+                          cc.safety_margin_m)  # np.clip's call costs ten times as much
 
     def _front_distances(self, members: list[int], mine: np.ndarray, slots: list[tuple[int, np.ndarray]],
                          ocp: MultiVehicleOcp) -> np.ndarray:
@@ -673,9 +690,9 @@ class CommittedAgent(SingleVehicleAgent):
         still = np.array([*stands(mine), *(len(p) == mine.shape[1] and bool(stands(p)) for _, p in slots)])
         need = np.minimum(cc.safety_distance_m, np.hypot(*(tips[:, None] - there[None]).transpose(2, 0, 1)))
         need = np.where(still[None] & (self._left_m(members) >= cc.committed_arrival_m)[:, None], need, 0.0)
-        columns = np.array([[q for q in range(m + len(slots)) if q != j] for j in range(m)], dtype=int).reshape(m, -1)
+        rows, columns = _others(m, len(slots))
         out = np.zeros((m, m - 1 + ocp.k_obs))
-        out[:, :columns.shape[1]] = np.take_along_axis(need, columns, axis=1)
+        out[:, :columns.shape[1]] = need[rows, columns]
         return out
 
     def _plan_start(self, members: list[int], mine: np.ndarray) -> np.ndarray:

@@ -468,7 +468,7 @@ class MultiVehicleOcp:
         x0[self._z_index[0]] = z0
         x0[self._u_index] = np.transpose(warm_states[:, 1:, SPEED:STEER + 1], (1, 0, 2))
         lbw, ubw = self._bounds(z0, hard, stop_at_end, first_inputs)
-        x0 = np.clip(x0, lbw, ubw)
+        x0 = np.minimum(np.maximum(x0, lbw), ubw)  # np.clip's call costs ten times as much
         if self._call is None:
             self._call = BufferedSolver(self._solver, self.n_w, self._lbg, self._ubg)
         t0 = time.perf_counter()
