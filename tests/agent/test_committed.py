@@ -182,6 +182,21 @@ def test_two_standing_vehicles_conflict_exactly_when_closer_than_the_threshold(d
     assert (1 in adj[0]) == (d < limit) and (0 in adj[1]) == (1 in adj[0])
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(2, 10), st.integers(2, 16), st.floats(0.05, 1.5), st.integers(0, 2**32 - 1))
+def test_the_conflict_graph_is_every_pair_of_plans_closer_than_the_threshold_between_their_samples(n, t, spread, seed):
+    # the definition, pair by pair: the graph of few plans is computed without a pre-filter, of many with one
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0.0, 4 * spread, (n, 1, 2))
+    plans = {j: np.concatenate([start[j] + np.cumsum(rng.normal(0.0, spread / 4, (t, 2)), axis=0),
+                                np.zeros((t, 3))], axis=1) for j in range(n)}
+    limit = conflict_threshold_m(CFG)
+    adj = conflict_graph(plans, limit)
+    for a in range(n):
+        want = tuple(b for b in range(n) if b != a and min_distance_between_samples(plans[a][:, :2], plans[b][:, :2]) < limit)
+        assert sorted(adj[a]) == list(want)
+
+
 def test_the_shifted_committed_plan_stands_at_its_end():
     model = VehicleModel(CFG.vehicle)
     plan = braking_plan(np.array([0.0, 0.0, 0.0, 0.8, 0.1]), model, 15, 0.2)

@@ -1,9 +1,10 @@
 """The OCP on hand-built cases: straight tracking, limits, and a crossing with the safety distance."""
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from agent.ocp import MultiVehicleOcp, align_reference_yaw
+from agent.ocp import BufferedSolver, MultiVehicleOcp, align_reference_yaw
 from common.config import Config
 from common.model import VehicleModel
 
@@ -27,6 +28,23 @@ def test_single_vehicle_tracks_a_straight_reference_within_limits(solver):
     assert np.abs(plan[:, 1] - 0.5).max() < 1e-3
     # dynamics: the plan is a rollout of its own inputs
     assert MODEL.rollout(plan[0], plan[1:, 3:5], 0.2) == pytest.approx(plan, abs=1e-6)
+
+
+def test_the_buffered_solver_gives_the_functions_solution_and_its_own_calls_statistics():
+    # a buffer evaluates in memory of its own: its statistics must be its last call's, not the function's
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    solver = ca.nlpsol("s", "ipopt", {"x": x, "p": p, "f": ca.sumsqr(x - p) ** 2, "g": x[0] + x[1]},
+                       {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes"}})
+    buffered = BufferedSolver(solver, 2, np.array([-10.0]), np.array([10.0]))
+    bounds = (np.full(2, -1e3), np.full(2, 1e3))
+    for target in (3.0, 300.0, 3.0):
+        xs, f = buffered(np.ones(2), np.array([target]), *bounds)
+        stats = buffered.stats()
+        ref = solver(x0=np.ones(2), p=target, lbx=bounds[0], ubx=bounds[1], lbg=-10.0, ubg=10.0)
+        assert np.array_equal(xs, np.asarray(ref["x"]).ravel()) and f == float(ref["f"])
+        assert stats["iter_count"] == solver.stats()["iter_count"] and stats["success"] == solver.stats()["success"]
+    solver(x0=np.ones(2), p=300.0, lbx=bounds[0], ubx=bounds[1], lbg=-10.0, ubg=10.0)  # the function's own call ...
+    assert buffered.stats()["iter_count"] != solver.stats()["iter_count"]  # ... is not the buffer's last one
 
 
 def test_acceleration_limit_binds_from_standstill():

@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from common.config import build_config
 from common.families import family_scenario
-from common.scenario import FleetReferences, Scenario, _cut_cycles, _find_cycle
+from common.scenario import FleetReferences, ProgressTracker, Scenario, _cut_cycles, _find_cycle
 
 CFG = build_config({}, [])
 REST = build_config({}, ["scenario.replan_off_path_m=0"])  # the resting rule alone (these vehicles appear beside the goal)
@@ -19,6 +19,19 @@ def _feed(refs: FleetReferences, xy_yaw, seconds: float, t0: float = 0.0, speed:
         refs.update(np.array([[*xy_yaw, speed, 0.0]]), t)
         t += 0.2
     return t
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from([("formation", 8), ("swap", 6), ("crossing", 5), ("corridor", 4)]), st.integers(1, 5))
+def test_the_trackers_position_on_its_path_is_the_interpolated_one_at_its_progress(family, seed):
+    # the progress is a path point's arc length; where points repeat one (Dubins joins), the last of them
+    for path in family_scenario(family[0], family[1], seed, CFG).paths(CFG):
+        tr = ProgressTracker(path, CFG.vehicle.max_speed_mps)
+        for s in (None, *path.s.tolist()):
+            tr.s = s
+            assert np.array_equal(tr.xy, np.array(path.xy_at(s or 0.0)))
+        tr.s = float(path.s[1]) / 3  # not a point's: interpolated
+        assert np.array_equal(tr.xy, np.array(path.xy_at(tr.s)))
 
 
 def test_a_vehicle_resting_beside_its_goal_gets_a_new_path_from_where_it_stands():
