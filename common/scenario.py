@@ -352,6 +352,8 @@ class FleetReferences:
         self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
         self._moved_from: dict[int, float] = {}  # ... and from where
         self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_gaps_ahead`)
+        # (waiting, waited for) -> (their paths, the points computed from, :meth:`_last_near`)
+        self._pair_cache: dict[tuple[int, int], tuple[ReferencePath, ReferencePath, int, int, np.ndarray]] = {}
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
@@ -399,18 +401,39 @@ class FleetReferences:
                 continue
             tr = self.trackers[j]
             s_j = tr.s or 0.0
-            ahead = tr.path.points[tr.path.s >= s_j - 1e-9]
+            ahead = tr.path.points[at[j]:]  # j's path from its progress on
             near = np.zeros(len(ahead), dtype=bool)
-            for q in qs:
-                rest = self.trackers[q].path.points[at[q]::4, :2]  # every 4th point of q's path from its progress on
-                near |= np.hypot(*(ahead[:, None, :2] - rest[None]).transpose(2, 0, 1)).min(axis=1) < clearance_m
+            for q in qs:  # within the clearance of every 4th point of q's path from q's progress on
+                near |= self._last_near(j, q, clearance_m, at[j], at[q])[:, at[q] % 4] >= at[q]
             # the stretch up to the goal that is near the rest of the others' paths: j stops just before it, so that
             # where it waits does not narrow their way (where it drives before is ordinary traffic, which the OCP
             # resolves)
             clear = np.flatnonzero(~near)
-            first = float(ahead[clear[-1] + 1, 3]) if len(clear) and clear[-1] + 1 < len(ahead) else s_j
+            stop = float(ahead[clear[-1] + 1, 3]) if len(clear) and clear[-1] + 1 < len(ahead) else s_j
             self.waits_for[j] = tuple(sorted(qs))
-            self.stop_s[j] = max(s_j, first - back_m)
+            self.stop_s[j] = max(s_j, stop - back_m)
+
+    def _last_near(self, j: int, q: int, clearance_m: float, from_j: int, from_q: int) -> np.ndarray:
+        """(K_j - from_j, 4) int: for each point i >= from_j of j's path and each r, the last point k = r (mod 4),
+        k >= from_q, of q's path within ``clearance_m`` of it (-1: none). Point i is near every 4th point of q's path
+        from point a >= from_q on exactly when ``[i - from_j, a % 4] >= a``. Kept while both paths stay and neither
+        progress point goes back behind where it was computed from (progress grows, but for its small look back)."""
+        pj, pq = self.trackers[j].path, self.trackers[q].path
+        cached = self._pair_cache.get((j, q))
+        if cached is None or cached[0] is not pj or cached[1] is not pq or from_j < cached[2] or from_q < cached[3]:
+            a, b = pj.points[from_j:, :2], pq.points[from_q:, :2]
+            last = np.full((len(a), 4), -1, dtype=np.int64)
+            rows = max(1, 8192 // max(len(b), 1))  # blocks of rows: temporaries that fresh pages need not back
+            for i in range(0, len(a), rows):
+                near = _closer_than(a[i:i + rows], b, clearance_m)
+                for r in range(4):
+                    k0 = from_q + (r - from_q) % 4  # the first point k >= from_q with k = r (mod 4)
+                    cols = near[:, k0 - from_q::4]
+                    if cols.shape[1]:
+                        at_end = cols.shape[1] - 1 - np.argmax(cols[:, ::-1], axis=1)  # the last true column
+                        last[i:i + rows, r] = np.where(cols.any(axis=1), k0 + 4 * at_end, -1)
+            cached = self._pair_cache[(j, q)] = (pj, pq, from_j, from_q, last)
+        return cached[4][from_j - cached[2]:]
 
     def _gaps_ahead(self, q: int, clearance_m: float) -> np.ndarray:
         """(N, K) bool: [j, i] whether one of every 4th point of vehicle q's path from point i on lies in a gap
@@ -471,6 +494,18 @@ class FleetReferences:
         waits for another vehicle, if it does)."""
         tr = self.trackers[j]
         return tr.path.trajectory(tr.s or 0.0, steps, dt_s, self.stop_s.get(j))
+
+
+def _closer_than(a: np.ndarray, b: np.ndarray, limit_m: float) -> np.ndarray:
+    """(len(a), len(b)) bool: ``np.hypot(a_i - b_k) < limit_m`` for points a (K, 2) and b (L, 2), exactly, at a fraction
+    of its cost: from the squared distances, with ``np.hypot`` only where they are too close to the limit to tell."""
+    dx, dy = np.subtract.outer(a[:, 0], b[:, 0]), np.subtract.outer(a[:, 1], b[:, 1])
+    squared, limit2 = dx * dx + dy * dy, limit_m * limit_m
+    near = squared < limit2
+    unsure = np.abs(squared - limit2) <= 1e-9 * limit2 + 1e-300  # rounding is ~1e-16 of it: a wide band
+    if unsure.any():
+        near[unsure] = np.hypot(dx[unsure], dy[unsure]) < limit_m
+    return near
 
 
 def _cut_cycles(edges: dict[int, set[int]]) -> None:
