@@ -352,8 +352,8 @@ class FleetReferences:
         self._moved_at: dict[int, float] = {}  # vehicle -> when its progress last grew by 5 cm ...
         self._moved_from: dict[int, float] = {}  # ... and from where
         self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_gaps_ahead`)
-        # (waiting, waited for) -> (their paths, the points computed from, :meth:`_last_near`)
-        self._pair_cache: dict[tuple[int, int], tuple[ReferencePath, ReferencePath, int, int, np.ndarray]] = {}
+        # (waiting, waited for) -> (their paths, the points computed from, residue -> :meth:`_last_near`)
+        self._pair_cache: dict[tuple[int, int], tuple[ReferencePath, ReferencePath, int, int, dict[int, np.ndarray]]] = {}
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""
@@ -404,7 +404,7 @@ class FleetReferences:
             ahead = tr.path.points[at[j]:]  # j's path from its progress on
             near = np.zeros(len(ahead), dtype=bool)
             for q in qs:  # within the clearance of every 4th point of q's path from q's progress on
-                near |= self._last_near(j, q, clearance_m, at[j], at[q])[:, at[q] % 4] >= at[q]
+                near |= self._last_near(j, q, clearance_m, at[j], at[q]) >= at[q]
             # the stretch up to the goal that is near the rest of the others' paths: j stops just before it, so that
             # where it waits does not narrow their way (where it drives before is ordinary traffic, which the OCP
             # resolves)
@@ -414,26 +414,28 @@ class FleetReferences:
             self.stop_s[j] = max(s_j, stop - back_m)
 
     def _last_near(self, j: int, q: int, clearance_m: float, from_j: int, from_q: int) -> np.ndarray:
-        """(K_j - from_j, 4) int: for each point i >= from_j of j's path and each r, the last point k = r (mod 4),
-        k >= from_q, of q's path within ``clearance_m`` of it (-1: none). Point i is near every 4th point of q's path
-        from point a >= from_q on exactly when ``[i - from_j, a % 4] >= a``. Kept while both paths stay and neither
-        progress point goes back behind where it was computed from (progress grows, but for its small look back)."""
+        """(K_j - from_j,) int: for each point i >= from_j of j's path, the last point k = from_q (mod 4), k >= from_q,
+        of q's path within ``clearance_m`` of it (-1: none): point i is near every 4th point of q's path from point
+        from_q on exactly when its entry is >= from_q. Each of the four residues is computed when first asked for (so
+        no step pays for more than one), and kept while both paths stay and neither progress point goes back behind
+        where it was computed from (progress grows, but for its small look back)."""
         pj, pq = self.trackers[j].path, self.trackers[q].path
         cached = self._pair_cache.get((j, q))
         if cached is None or cached[0] is not pj or cached[1] is not pq or from_j < cached[2] or from_q < cached[3]:
-            a, b = pj.points[from_j:, :2], pq.points[from_q:, :2]
-            last = np.full((len(a), 4), -1, dtype=np.int64)
+            cached = self._pair_cache[(j, q)] = (pj, pq, from_j, from_q, {})
+        _, _, j0, q0, last = cached
+        r = from_q % 4
+        if r not in last:
+            k0 = q0 + (r - q0) % 4  # the first point k >= q0 with k = r (mod 4)
+            a, b = pj.points[j0:, :2], pq.points[k0::4, :2]
+            column = np.full(len(a), -1, dtype=np.int64)
             rows = max(1, 8192 // max(len(b), 1))  # blocks of rows: temporaries that fresh pages need not back
-            for i in range(0, len(a), rows):
+            for i in range(0, len(a) if len(b) else 0, rows):
                 near = _closer_than(a[i:i + rows], b, clearance_m)
-                for r in range(4):
-                    k0 = from_q + (r - from_q) % 4  # the first point k >= from_q with k = r (mod 4)
-                    cols = near[:, k0 - from_q::4]
-                    if cols.shape[1]:
-                        at_end = cols.shape[1] - 1 - np.argmax(cols[:, ::-1], axis=1)  # the last true column
-                        last[i:i + rows, r] = np.where(cols.any(axis=1), k0 + 4 * at_end, -1)
-            cached = self._pair_cache[(j, q)] = (pj, pq, from_j, from_q, last)
-        return cached[4][from_j - cached[2]:]
+                at_end = len(b) - 1 - np.argmax(near[:, ::-1], axis=1)  # the last point within the clearance
+                column[i:i + rows] = np.where(near.any(axis=1), k0 + 4 * at_end, -1)
+            last[r] = column
+        return last[r][from_j - j0:]
 
     def _gaps_ahead(self, q: int, clearance_m: float) -> np.ndarray:
         """(N, K) bool: [j, i] whether one of every 4th point of vehicle q's path from point i on lies in a gap

@@ -69,9 +69,10 @@ def test_the_waiting_rules_lookup_says_which_points_are_near_every_fourth_point_
     from_j, from_q = data.draw(st.integers(0, n - 1)), data.draw(st.integers(0, m - 1))
     at_j, at_q = data.draw(st.integers(from_j, n - 1)), data.draw(st.integers(from_q, m - 1))
     refs._last_near(0, 1, 0.1, from_j, from_q)  # computed from there, then looked up from further on
-    last = refs._last_near(0, 1, 0.1, at_j, at_q)
-    want = (np.hypot(*(pj.points[at_j:, None, :2] - pq.points[None, at_q::4, :2]).transpose(2, 0, 1)) < 0.1).any(axis=1)
-    assert np.array_equal(last[:, at_q % 4] >= at_q, want)
+    for a in (at_q, from_q, min(at_q + 1, m - 1)):
+        last = refs._last_near(0, 1, 0.1, at_j, a)
+        want = (np.hypot(*(pj.points[at_j:, None, :2] - pq.points[None, a::4, :2]).transpose(2, 0, 1)) < 0.1).any(axis=1)
+        assert np.array_equal(last >= a, want)
 
 
 def test_a_vehicle_resting_beside_its_goal_gets_a_new_path_from_where_it_stands():
