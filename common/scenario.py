@@ -43,7 +43,7 @@ class ReferencePath:
         self.decel_mps2 = decel_mps2
         # continuous yaw along the path, so interpolation never crosses a 2 pi jump
         self.yaw = np.unwrap(self.points[:, 2])
-        self._s_list = self.s.tolist()  # for bisect: a search on a list costs a tenth of np.searchsorted's call
+        self.arc_lengths = self.s.tolist()  # s as a list, for bisect (a tenth of the cost of np.searchsorted's call)
 
     def speed_at(self, s: np.ndarray | float, stop_s: float | None = None) -> np.ndarray:
         """Reference speed at arc length s, braking to stop at the goal (or at ``stop_s``)."""
@@ -67,12 +67,12 @@ class ReferencePath:
 
     def project(self, xy: np.ndarray, s_lo: float = 0.0, s_hi: float = math.inf) -> float:
         """Arc length of the path point nearest to xy among points with s in [s_lo, s_hi]."""
-        i0 = bisect.bisect_left(self._s_list, s_lo)
-        i1 = bisect.bisect_right(self._s_list, s_hi)
-        i0 = min(max(i0, 0), len(self._s_list) - 1)
+        i0 = bisect.bisect_left(self.arc_lengths, s_lo)
+        i1 = bisect.bisect_right(self.arc_lengths, s_hi)
+        i0 = min(max(i0, 0), len(self.arc_lengths) - 1)
         i1 = max(i1, i0 + 1)
         seg = self.points[i0:i1, :2]
-        return self._s_list[i0 + int(np.argmin(((seg - xy) ** 2).sum(axis=1)))]
+        return self.arc_lengths[i0 + int(np.argmin(((seg - xy) ** 2).sum(axis=1)))]
 
     def distance_to(self, xy: np.ndarray) -> float:
         """Distance [m] from xy to the nearest point of the whole path."""
@@ -134,8 +134,8 @@ class ProgressTracker:
         at that arc length (the progress always is a path point's), which is exactly what :meth:`ReferencePath.xy_at`
         interpolates there, without its cost."""
         s = self.s or 0.0
-        j = bisect.bisect_right(self.path._s_list, s) - 1
-        if j < 0 or self.path._s_list[j] != s:
+        j = bisect.bisect_right(self.path.arc_lengths, s) - 1
+        if j < 0 or self.path.arc_lengths[j] != s:
             return np.array(self.path.xy_at(s))
         return self.path.points[j, :2]
 
@@ -385,7 +385,7 @@ class FleetReferences:
         for q, tr in enumerate(self.trackers):  # a vehicle that makes no progress is not waited for
             if q not in self._moved_at or (tr.s or 0.0) >= self._moved_from[q] + 0.05:
                 self._moved_at[q], self._moved_from[q] = t_s, tr.s or 0.0
-        at = [bisect.bisect_left(tr.path._s_list, (tr.s or 0.0) - 1e-9) for tr in self.trackers]  # progress' point
+        at = [bisect.bisect_left(tr.path.arc_lengths, (tr.s or 0.0) - 1e-9) for tr in self.trackers]  # progress' point
         blocks = np.zeros((n, n), dtype=bool)  # blocks[j, q]: j's goal is a side of a gap that q has yet to pass
         for q in range(n):
             gaps = self._gaps_ahead(q, clearance_m)
