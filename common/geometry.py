@@ -72,3 +72,15 @@ def min_distances_between_samples(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     t = np.where(denom > 1e-15, np.clip(-(r0 * dr).sum(axis=2) / np.where(denom > 1e-15, denom, 1.0), 0.0, 1.0), 0.0)
     closest = r0 + t[..., None] * dr
     return np.sqrt((closest * closest).sum(axis=2)).min(axis=1)
+
+
+def closer_than(a: np.ndarray, b: np.ndarray, limit_m: float) -> np.ndarray:
+    """(len(a), len(b)) bool: ``np.hypot(a_i - b_k) < limit_m`` for points a (K, 2) and b (L, 2), exactly, at a fraction
+    of its cost: from the squared distances, with ``np.hypot`` only where they are too close to the limit to tell."""
+    dx, dy = np.subtract.outer(a[:, 0], b[:, 0]), np.subtract.outer(a[:, 1], b[:, 1])
+    squared, limit2 = dx * dx + dy * dy, limit_m * limit_m
+    near = squared < limit2
+    unsure = np.abs(squared - limit2) <= 1e-9 * limit2 + 1e-300  # rounding is ~1e-16 of it: a wide band
+    if unsure.any():
+        near[unsure] = np.hypot(dx[unsure], dy[unsure]) < limit_m
+    return near

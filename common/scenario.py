@@ -22,6 +22,7 @@ import numpy as np
 from common import dubins
 from common.config import Config, read_toml
 from common.errors import ConfigError
+from common.geometry import closer_than
 
 Pose = tuple[float, float, float]
 
@@ -431,7 +432,7 @@ class FleetReferences:
             column = np.full(len(a), -1, dtype=np.int64)
             rows = max(1, 8192 // max(len(b), 1))  # blocks of rows: temporaries that fresh pages need not back
             for i in range(0, len(a) if len(b) else 0, rows):
-                near = _closer_than(a[i:i + rows], b, clearance_m)
+                near = closer_than(a[i:i + rows], b, clearance_m)
                 at_end = len(b) - 1 - np.argmax(near[:, ::-1], axis=1)  # the last point within the clearance
                 column[i:i + rows] = np.where(near.any(axis=1), k0 + 4 * at_end, -1)
             last[r] = column
@@ -496,18 +497,6 @@ class FleetReferences:
         waits for another vehicle, if it does)."""
         tr = self.trackers[j]
         return tr.path.trajectory(tr.s or 0.0, steps, dt_s, self.stop_s.get(j))
-
-
-def _closer_than(a: np.ndarray, b: np.ndarray, limit_m: float) -> np.ndarray:
-    """(len(a), len(b)) bool: ``np.hypot(a_i - b_k) < limit_m`` for points a (K, 2) and b (L, 2), exactly, at a fraction
-    of its cost: from the squared distances, with ``np.hypot`` only where they are too close to the limit to tell."""
-    dx, dy = np.subtract.outer(a[:, 0], b[:, 0]), np.subtract.outer(a[:, 1], b[:, 1])
-    squared, limit2 = dx * dx + dy * dy, limit_m * limit_m
-    near = squared < limit2
-    unsure = np.abs(squared - limit2) <= 1e-9 * limit2 + 1e-300  # rounding is ~1e-16 of it: a wide band
-    if unsure.any():
-        near[unsure] = np.hypot(dx[unsure], dy[unsure]) < limit_m
-    return near
 
 
 def _cut_cycles(edges: dict[int, set[int]]) -> None:

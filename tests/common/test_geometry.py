@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.geometry import (
+    closer_than,
     colliding_pairs,
     footprint_corners,
     min_distance_between_samples,
@@ -61,3 +62,14 @@ def test_batched_between_samples_distances_are_each_pairs_own():
         dense = (a[p, :-1] + t * (a[p, 1:] - a[p, :-1])) - (b[p, :-1] + t * (b[p, 1:] - b[p, :-1]))
         assert batch[p] <= np.hypot(dense[..., 0], dense[..., 1]).min() + 1e-12
         assert batch[p] >= np.hypot(dense[..., 0], dense[..., 1]).min() - 1e-3
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 300), st.integers(1, 300), st.floats(0.01, 1.0), st.integers(0, 2**32 - 1))
+def test_closer_than_is_the_hypot_comparison_exactly_also_at_the_limit(n, m, limit, seed):
+    rng = np.random.default_rng(seed)
+    a, b = rng.uniform(0.0, 4.0, (n, 2)), rng.uniform(0.0, 4.0, (m, 2))
+    b[0] = a[0] + [limit, 0.0]  # exactly at the limit, and as near as rounding makes it
+    b[-1] = a[-1] + [0.6 * limit, 0.8 * limit]
+    want = np.hypot(*(a[:, None] - b[None]).transpose(2, 0, 1)) < limit
+    assert np.array_equal(closer_than(a, b, limit), want)

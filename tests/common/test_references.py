@@ -6,15 +6,7 @@ from hypothesis import strategies as st
 
 from common.config import build_config
 from common.families import family_scenario
-from common.scenario import (
-    FleetReferences,
-    ProgressTracker,
-    ReferencePath,
-    Scenario,
-    _closer_than,
-    _cut_cycles,
-    _find_cycle,
-)
+from common.scenario import FleetReferences, ProgressTracker, ReferencePath, Scenario, _cut_cycles, _find_cycle
 
 CFG = build_config({}, [])
 REST = build_config({}, ["scenario.replan_off_path_m=0"])  # the resting rule alone (these vehicles appear beside the goal)
@@ -40,17 +32,6 @@ def test_the_trackers_position_on_its_path_is_the_interpolated_one_at_its_progre
             assert np.array_equal(tr.xy, np.array(path.xy_at(s or 0.0)))
         tr.s = float(path.s[1]) / 3  # not a point's: interpolated
         assert np.array_equal(tr.xy, np.array(path.xy_at(tr.s)))
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.integers(1, 300), st.integers(1, 300), st.floats(0.01, 1.0), st.integers(0, 2**32 - 1))
-def test_closer_than_is_the_hypot_comparison_exactly_also_at_the_limit(n, m, limit, seed):
-    rng = np.random.default_rng(seed)
-    a, b = rng.uniform(0.0, 4.0, (n, 2)), rng.uniform(0.0, 4.0, (m, 2))
-    b[0] = a[0] + [limit, 0.0]  # exactly at the limit, and as near as rounding makes it
-    b[-1] = a[-1] + [0.6 * limit, 0.8 * limit]
-    want = np.hypot(*(a[:, None] - b[None]).transpose(2, 0, 1)) < limit
-    assert np.array_equal(_closer_than(a, b, limit), want)
 
 
 @settings(max_examples=40, deadline=None)
