@@ -41,8 +41,11 @@ class _StartAborted(Exception):
 class AgentShell:
     """Wires one controller (an SCDMPC agent or the central CMPC) to Zenoh."""
 
-    def __init__(self, spec: RunSpec, node: Node, credential: Credential | None = None):
+    def __init__(self, spec: RunSpec, node: Node, credential: Credential | None = None, solvers: object | None = None):
+        """solvers: the fleet's :class:`agent.protocol.SolverBank`, built already (an agent forked by
+        :mod:`agent.forkhost`); None: this process builds its own."""
         self.spec, self.cfg, self.credential = spec, spec.cfg, credential
+        self.solvers = solvers
         self.keys = Keys(spec.run_id)
         self.node = node
         self.inbox = Inbox.for_config(self.cfg.lab.agent_inbox_capacity, self.cfg.lab)
@@ -76,7 +79,7 @@ class AgentShell:
 
         try:
             self.core = make_controller(self.spec.controller, self.node, self.spec.scenario.paths(self.cfg), self.cfg,
-                                        on_built=on_built)
+                                        solvers=self.solvers, on_built=on_built)
         finally:
             pub.undeclare()
         self.build_s = time.perf_counter() - t0
@@ -274,7 +277,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"agent: error: {exc}", file=sys.stderr)
         return 2
-    shell = AgentShell(spec, node, credential)
+    return run_agent(spec, node, credential)
+
+
+def run_agent(spec: RunSpec, node: Node, credential: Credential | None, solvers: object | None = None) -> int:
+    """Run one agent (or the central CMPC) until the run ends or SIGTERM / SIGINT; its exit status."""
+    shell = AgentShell(spec, node, credential, solvers)
 
     def on_signal(signum: int, _frame: Any) -> None:
         shell.stop = True
@@ -286,4 +294,3 @@ def main(argv: list[str] | None = None) -> int:
     except ScdmpcError as exc:  # the session could not be opened
         print(f"agent: error: {exc}", file=sys.stderr)
         return 2
-

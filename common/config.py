@@ -298,6 +298,10 @@ class LabConfig:
                              lo=0.1, hi=3600.0)
     step_timeout_s: float = _f(2.0, "s", "simulated clock: an agent still waiting for a neighbour after this falls back",
                                lo=0.01, hi=600.0)
+    agent_start: str = _f("fork", "-", "fleet: how the launcher starts the agents of the lab's machine: fork (one "
+                          "process builds the solvers once and forks every agent from it, so they share that build; "
+                          "agent/forkhost.py) or spawn (each agent a fresh interpreter that builds its own); agents on "
+                          "other hosts are always spawned", choices=("fork", "spawn"))
     untimed_first_step: bool = _f(True, "-", "real time (and in-process modelled timing): start the clock once every "
                                   "agent has answered step 0")
     wifi_copies: int = _f(3, "1", "every state list (the lab) and every command (the agents) is sent this many times over "

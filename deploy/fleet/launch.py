@@ -1,7 +1,8 @@
 """``scdmpc launch``: start, watch and stop a fleet (``scdmpc netem`` is :mod:`deploy.fleet.netem`).
 
 The launcher starts the lab simulator (which hosts the Zenoh router), waits for its liveliness
-token, starts one agent process per vehicle (or the central CMPC process), waits for every
+token, starts one agent process per vehicle (or the central CMPC process; the agents of this machine
+forked from one agent host that builds their solvers once, :mod:`agent.forkhost`), waits for every
 agent's token (liveliness, never sleeps), tells the lab to start, shows progress, and when the
 lab is done, stops every process and writes ``DIR/summary.json``. Every exit path (the end, a
 crashed lab, a timeout, Ctrl-C, an exception) goes through :meth:`Fleet.shutdown`: SIGTERM, then
@@ -35,11 +36,13 @@ from common.runspec import RunSpec, claim_run_dir, process_input_line
 from common.scenario import Scenario
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put
 from deploy.args import sigterm_as_interrupt
+from deploy.fleet.adopt import Adopted, HostReports, set_subreaper
 from deploy.fleet.hosts import LAB_HOST, Inventory
 from deploy.progress import Progress
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 GRACE_S = 5.0
+AGENT_HOST = "agent-host"  # the process that builds the solvers once and forks the local agents (agent/forkhost.py)
 DEFAULT_FOXGLOVE_PORT = 8765  # Foxglove's default for a WebSocket connection
 
 
@@ -76,6 +79,15 @@ def _startup_report(payload: bytes) -> tuple[int, int] | None:
     return done, total
 
 
+def _startup_progress(built: dict[str, tuple[int, int, int]], agents: int) -> tuple[int, int]:
+    """(solvers built, solvers to build) of a fleet's start-up from its reporters' (built, of, agents it builds
+    for): an agent builds its own, the agent host one set for all it forks; an agent not heard of yet counts
+    as many as the others build each."""
+    covered = sum(a for _, _, a in built.values())
+    per_agent = max((t for _, t, _ in built.values()), default=0)
+    return sum(b for b, _, _ in built.values()), sum(t for _, t, _ in built.values()) + max(agents - covered, 0) * per_agent
+
+
 class FleetError(ScdmpcError):
     """The fleet could not be brought up or the lab failed."""
 
@@ -103,44 +115,93 @@ class Fleet:
         self.failures: list[str] = []
         self.memory: dict[str, dict[str, Any]] = {}
         self.startup_s: dict[str, float] = {}  # seconds from the start of run() until the lab / the agents were up
+        self.host_reports: HostReports | None = None  # the agent host's reports, if the local agents are forked
+        self.forked: list[str] = []  # the agents forked from the agent host
+        self.unadopted: set[str] = set()  # forked agents whose process the launcher has not been told yet
+        self.subreaper = False
         self.t0 = time.monotonic()
 
     def say(self, text: str) -> None:
         if not self.quiet:
             print(text, file=sys.stderr, flush=True)
 
-    def _spawn(self, name: str, role: str, ident: Any, module: str, extra: list[str], node: Node) -> None:
-        """Start a process on its host (the inventory's prefix, or here) with its spec and credential on stdin."""
+    def _spawn(self, name: str, role: str | None, ident: Any, module: str, extra: list[str], nodes: list[Node],
+               pass_fds: tuple[int, ...] = ()) -> None:
+        """Start a process on its host (the inventory's prefix, or here) with the spec and the credential of each of
+        ``nodes`` on stdin (one line each); role None: a helper, not one of the run's processes."""
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
         self._log_files.append(log)
-        host = self.inventory.host_of(node) if self.inventory is not None else None
+        host = self.inventory.host_of(nodes[0]) if self.inventory is not None else None
         python = host.python if host is not None and host.python else sys.executable
-        cmd = [*(host.prefix if host is not None else ()), python, "-u", "-m", module, "--spec", "-", *extra]
+        spec_arg = ["--spec", "-"] if role is not None else []
+        cmd = [*(host.prefix if host is not None else ()), python, "-u", "-m", module, *spec_arg, *extra]
         try:
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=child_env())
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=child_env(),
+                                    pass_fds=pass_fds)
         except OSError as exc:
             raise FleetError(f"cannot start {name}{f' on {host.name}' if host else ''} ({shlex.join(cmd[:3])} ...): "
                              f"{exc.strerror}") from None
         self.procs[name] = proc
-        self.roles[name] = (role, ident)
-        self.placed[name] = host.name if host is not None else LAB_HOST
+        if role is not None:
+            self.roles[name] = (role, ident)
+            self.placed[name] = host.name if host is not None else LAB_HOST
         with contextlib.suppress(BrokenPipeError):  # a process that died at once is reported by check_children
-            proc.stdin.write(process_input_line(self.spec, self.credentials.get(user_of(node))))  # type: ignore[union-attr]
+            for node in nodes:
+                proc.stdin.write(process_input_line(self.spec, self.credentials.get(user_of(node))))  # type: ignore[union-attr]
             proc.stdin.close()  # type: ignore[union-attr]
 
     def start_lab(self) -> None:
-        self._spawn("lab", "lab", None, "lab_sim", [], LAB)
+        self._spawn("lab", "lab", None, "lab_sim", [], [LAB])
 
     def start_agents(self) -> list[str]:
-        """One process per controller node; returns their names (``agent-<i>`` or ``central``)."""
+        """One process per controller node; returns their names (``agent-<i>`` or ``central``). The SCDMPC agents of
+        this machine are forked from one agent host (``lab.agent_start``), the others spawned one by one."""
+        nodes = controller_nodes(self.spec.controller, self.spec.scenario.n)
+        local = [n for n in nodes if n.is_agent and (self.inventory is None or self.inventory.host_of(n) is None)]
+        if self.spec.cfg.lab.agent_start == "fork" and local and self.spec.controller == "scdmpc":
+            self.subreaper = set_subreaper(True)
+        forked = local if self.subreaper else []
+        if forked:
+            self._start_agent_host(forked)
         names = []
-        for node in controller_nodes(self.spec.controller, self.spec.scenario.n):
-            if node == CENTRAL:
-                self._spawn("central", "central", "central", "agent", ["--central"], node)
+        for node in nodes:
+            name = "central" if node == CENTRAL else f"agent-{node.vehicle}"
+            if node in forked:
+                self.roles[name] = ("agent", node.vehicle)
+                self.placed[name] = LAB_HOST
+            elif node == CENTRAL:
+                self._spawn(name, "central", "central", "agent", ["--central"], [node])
             else:
-                self._spawn(f"agent-{node.vehicle}", "agent", node.vehicle, "agent", ["--id", str(node.vehicle)], node)
-            names.append(list(self.procs)[-1])
+                self._spawn(name, "agent", node.vehicle, "agent", ["--id", str(node.vehicle)], [node])
+            names.append(name)
         return names
+
+    def _start_agent_host(self, nodes: list[Node]) -> None:
+        """The agent host (:mod:`agent.forkhost`): it builds the solvers, forks ``nodes`` and exits; the launcher,
+        a child subreaper, adopts the agents as they report themselves (:meth:`adopt`)."""
+        read_fd, write_fd = os.pipe()
+        try:
+            self._spawn(AGENT_HOST, None, None, "agent.forkhost",
+                        ["--ids", ",".join(str(n.vehicle) for n in nodes), "--logs", str(self.logs),
+                         "--report-fd", str(write_fd), "--parent", str(os.getpid())], nodes, pass_fds=(write_fd,))
+        except FleetError:
+            os.close(read_fd)
+            raise
+        finally:
+            os.close(write_fd)
+        self.host_reports = HostReports(read_fd)
+        self.forked = [f"agent-{n.vehicle}" for n in nodes]
+        self.unadopted = set(self.forked)
+
+    def adopt(self) -> None:
+        """Take over every forked agent that has reported its process."""
+        reports = self.host_reports
+        while reports is not None and not reports.agents.empty():
+            vehicle, pid = reports.agents.get()
+            name = f"agent-{vehicle}"
+            if name in self.unadopted:
+                self.unadopted.discard(name)
+                self.procs[name] = Adopted(pid)
 
     def check_children(self) -> None:
         """Report every child that exited; raise FleetError if the lab died before it was done."""
@@ -149,10 +210,17 @@ class Fleet:
             if code is None or name in self.reported_exits:
                 continue
             self.reported_exits.add(name)
+            if name == AGENT_HOST:  # it exits once it has forked the agents
+                if code != 0:
+                    raise FleetError(f"the agent host (it builds the solvers and forks the agents) exited with status "
+                                     f"{code}; see {self.logs / (AGENT_HOST + '.log')}")
+                continue
             if name == "lab":
                 if code != 0:
                     raise FleetError(f"the lab process exited with status {code}; see {self.logs / 'lab.log'}")
                 continue
+            if code == 0 and "agents" in self.startup_s:
+                continue  # an agent that stops by itself once up: the lab (its token) went at the end of the run
             msg = f"{name} (pid {p.pid}) exited with status {code} during the run; see {self.logs / (name + '.log')}"
             self.failures.append(msg)
             self.say(f"warning: {msg}")
@@ -164,7 +232,7 @@ class Fleet:
         restarts the timeout, shows progress and tells the lab to keep waiting for the start, so a slow start-up
         that progresses is waited for and one that hangs is not."""
         missing = set(tokens)
-        built: dict[str, tuple[int, int]] = {}
+        built: dict[str, tuple[int, int, int]] = {}  # reporter -> (solvers built, of, agents it builds for)
         shown = Progress(what, not self.quiet and startup, unit="solver")
         last_wait = 0.0
 
@@ -181,10 +249,15 @@ class Fleet:
             subs.append(session.declare_subscriber(self.keys.all_startup(), on_startup))
         try:
             deadline = time.monotonic() + timeout_s
-            while missing:
+            while missing or (startup and self.unadopted):
                 self.check_children()
+                self.adopt()
+                reports = self.host_reports
+                while startup and reports is not None and not reports.built.empty():
+                    done, total = reports.built.get()
+                    self.events.put(("startup", AGENT_HOST, json.dumps({"built": done, "of": total}).encode()))
                 for name in list(self.procs):
-                    if name in self.reported_exits and name != "lab":
+                    if name in self.reported_exits and name not in ("lab", AGENT_HOST):
                         raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
                 if time.monotonic() > deadline:
                     raise FleetError(f"{what}: still waiting for {', '.join(sorted(missing))} after {timeout_s:.0f} s"
@@ -197,9 +270,9 @@ class Fleet:
                 if kind == "alive" and "PUT" in data:
                     missing.discard(key)
                 elif kind == "startup" and (report := _startup_report(data)) is not None:
-                    built[key] = report
+                    built[key] = (*report, len(self.forked) if key == AGENT_HOST else 1)
                     deadline = time.monotonic() + timeout_s
-                    shown(sum(b for b, _ in built.values()), max(t for _, t in built.values()) * len(tokens))
+                    shown(*_startup_progress(built, len(tokens)))
                     if time.monotonic() - last_wait > 1.0:  # the lab gives up waiting for its start otherwise
                         last_wait = time.monotonic()
                         session.put(self.keys.control(), b"wait")
@@ -210,6 +283,7 @@ class Fleet:
 
     def shutdown(self) -> dict[str, int | None]:
         """Stop every process: SIGTERM, wait, SIGKILL. Returns exit statuses."""
+        self._stop_agent_host()
         for name, p in self.procs.items():
             if p.poll() is None and name != "lab":
                 with contextlib.suppress(ProcessLookupError):
@@ -234,7 +308,26 @@ class Fleet:
                 p.wait()
         for f in self._log_files:
             f.close()
+        if self.subreaper:
+            self.subreaper = not set_subreaper(False)
         return {name: p.returncode for name, p in self.procs.items()}
+
+    def _stop_agent_host(self) -> None:
+        """Stop the agent host if it still builds (it has forked nobody then), or wait for it if it forks, and adopt
+        every agent it forked, so that the rest of :meth:`shutdown` stops them too."""
+        host = self.procs.get(AGENT_HOST)
+        if host is None or self.host_reports is None:
+            return
+        if host.poll() is None:
+            host.send_signal(signal.SIGTERM)  # blocked while it forks: then it finishes forking and exits
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                host.wait(timeout=GRACE_S)
+        if host.poll() is None:
+            host.kill()
+            host.wait()
+        if self.unadopted and not self.host_reports.done(GRACE_S + 1.0):
+            self.say(f"the agent host's agents did not all report: {', '.join(sorted(self.unadopted))}")
+        self.adopt()
 
     def run(self, timeout_s: float, progress: Progress, kills: list[tuple[int, int]], on_started: Any = None) -> None:
         """Bring the fleet up (lab, then agents, each waited for by liveliness), start it, watch it to the end."""
@@ -330,7 +423,8 @@ class Fleet:
 
     def processes(self) -> list[dict[str, Any]]:
         return [{"role": role, "id": ident, "host": self.placed[name], "pid": self.procs[name].pid,
-                 "exit_status": self.procs[name].returncode} for name, (role, ident) in self.roles.items()]
+                 "exit_status": self.procs[name].returncode} for name, (role, ident) in self.roles.items()
+                if name in self.procs]  # a forked agent that never reported itself has no process to show
 
     def hosts_lost(self, losses: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The hosts (of the inventory) all of whose agents the lab lost at once and never got back: the host's

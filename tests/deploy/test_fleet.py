@@ -455,3 +455,57 @@ def test_the_launcher_waits_for_agents_that_build_their_solvers_but_not_for_one_
             agent.join()
             sub.undeclare()
     fleet.shutdown()
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Every process of this machine whose command line contains ``text``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text.encode() in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_forked_agents_share_one_build_and_decide_as_spawned_ones(tmp_path):
+    overrides = ["sim.duration_s=6"]
+    forked, out = _run(tmp_path / "fork", 3, 1, overrides)
+    spawned, _ = _run(tmp_path / "spawn", 3, 1, [*overrides, "lab.agent_start=spawn"])
+    for summary in (forked, spawned):
+        _assert_all_gone(summary)
+        assert summary["process_failures"] == []
+    assert {k: forked[k] for k in DECISION_KEYS} == {k: spawned[k] for k in DECISION_KEYS}
+    assert forked["path_deviation_m"] == spawned["path_deviation_m"]
+    host_log = (out / "logs" / "agent-host.log").read_text()
+    assert "solvers built" in host_log and "forking agents 0,1,2" in host_log
+    for i in range(3):  # each forked agent has its own log, and built nothing itself
+        assert "up (solvers built in 0.0" in (out / "logs" / f"agent-{i}.log").read_text()
+    assert {p["role"] for p in forked["processes"]} == {"lab", "agent"} and len(forked["processes"]) == 4
+    assert forked["exit_statuses"]["agent-host"] == 0
+
+
+@pytest.mark.parametrize("when", ["building", "built"])
+def test_a_stop_while_the_agent_host_builds_or_forks_leaves_no_process(tmp_path, when):
+    # no lab: the host builds and forks without one; its agents then wait for a router that is not there
+    cfg = build_config({}, ["lab.access_control=false"])
+    n = 8 if when == "building" else 2
+    spec = RunSpec("forkstop", f"tcp/127.0.0.1:{free_tcp_port()}", "scdmpc", cfg, formation(n, 1, cfg), tmp_path)
+    fleet = Fleet(spec, tmp_path, quiet=True)
+    try:
+        fleet.start_agents()
+        reports = fleet.host_reports
+        assert reports is not None and fleet.unadopted == {f"agent-{i}" for i in range(n)}
+        deadline = time.monotonic() + 120
+        done = total = 0
+        while (done == 0 if when == "building" else done < total or total == 0) and time.monotonic() < deadline:
+            done, total = reports.built.get(timeout=60)
+    finally:
+        statuses = fleet.shutdown()
+    assert done > 0 and (when == "building") == (done < total)
+    if when == "building":
+        assert statuses["agent-host"] == -signal.SIGTERM and all(f"agent-{i}" not in statuses for i in range(n))
+    assert all(code is not None for code in statuses.values())
+    assert _processes_naming(str(tmp_path / "logs")) == [], "no agent host and no agent of it is left"
