@@ -509,3 +509,13 @@ def test_a_stop_while_the_agent_host_builds_or_forks_leaves_no_process(tmp_path,
         assert statuses["agent-host"] == -signal.SIGTERM and all(f"agent-{i}" not in statuses for i in range(n))
     assert all(code is not None for code in statuses.values())
     assert _processes_naming(str(tmp_path / "logs")) == [], "no agent host and no agent of it is left"
+
+
+def test_start_up_progress_counts_the_agent_hosts_build_once_for_all_it_forks():
+    from deploy.fleet.launch import _startup_progress
+
+    # 6 agents: 4 forked from the host (8 solvers for all of them), 2 spawned elsewhere, one not heard of yet
+    built = {"agent-host": (3, 8, 4), "P/agent/4/startup": (5, 8, 1)}
+    assert _startup_progress(built, 6) == (3 + 5, 8 + 8 + 8)
+    assert _startup_progress({"agent-host": (8, 8, 6)}, 6) == (8, 8)  # all forked: one build
+    assert _startup_progress({"a": (1, 8, 1)}, 4) == (1, 32)  # all spawned: each builds its own
