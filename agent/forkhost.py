@@ -8,7 +8,8 @@ are up as soon as it is done. ``scdmpc launch`` starts the agents of the lab's m
 
 The host never touches Zenoh (a forked Zenoh runtime is not usable): it reads every agent's run spec and
 credential from standard input (one :func:`common.runspec.process_input_line` per id, in the order of
-``--ids``), builds, and forks one child per agent, each with its own log (``LOGS/agent-<i>.log``), its own
+``--ids``), builds (while the lab comes up), waits for the line ``go`` (the router is up; end of input: stop
+without forking), and forks one child per agent, each with its own log (``LOGS/agent-<i>.log``), its own
 credential and its own session, opened after the fork. Then it exits, so that its children are adopted by the
 launcher (``--parent``, a child subreaper: :mod:`deploy.fleet.adopt`) and are its children like spawned ones.
 
@@ -103,8 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     except _Orphaned:
         print("agent host: the launcher is gone; stopping", file=sys.stderr)
         return 0
-    print(f"[agent host] {built[0]} solvers built in {time.perf_counter() - t0:.2f} s; forking agents "
-          f"{args.ids}", file=sys.stderr, flush=True)
+    print(f"[agent host] {built[0]} solvers built in {time.perf_counter() - t0:.2f} s", file=sys.stderr, flush=True)
+    if sys.stdin.readline().strip() != "go":  # the launcher says go once the lab's router is up
+        print("[agent host] not told to fork the agents (the launcher stopped); stopping", file=sys.stderr)
+        return 0
+    print(f"[agent host] forking agents {args.ids}", file=sys.stderr, flush=True)
     signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)  # no stop between two forks: every agent reports itself
     sys.stdout.flush()
     sys.stderr.flush()

@@ -119,6 +119,7 @@ class Fleet:
         self.forked: list[str] = []  # the agents forked from the agent host
         self.unadopted: set[str] = set()  # forked agents whose process the launcher has not been told yet
         self.subreaper = False
+        self._host_asked = False  # start_agent_host() ran
         self.t0 = time.monotonic()
 
     def say(self, text: str) -> None:
@@ -126,9 +127,10 @@ class Fleet:
             print(text, file=sys.stderr, flush=True)
 
     def _spawn(self, name: str, role: str | None, ident: Any, module: str, extra: list[str], nodes: list[Node],
-               pass_fds: tuple[int, ...] = ()) -> None:
+               pass_fds: tuple[int, ...] = (), keep_stdin: bool = False) -> None:
         """Start a process on its host (the inventory's prefix, or here) with the spec and the credential of each of
-        ``nodes`` on stdin (one line each); role None: a helper, not one of the run's processes."""
+        ``nodes`` on stdin (one line each; keep_stdin: stdin stays open for more); role None: a helper, not one of
+        the run's processes."""
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in shutdown()
         self._log_files.append(log)
         host = self.inventory.host_of(nodes[0]) if self.inventory is not None else None
@@ -148,25 +150,41 @@ class Fleet:
         with contextlib.suppress(BrokenPipeError):  # a process that died at once is reported by check_children
             for node in nodes:
                 proc.stdin.write(process_input_line(self.spec, self.credentials.get(user_of(node))))  # type: ignore[union-attr]
-            proc.stdin.close()  # type: ignore[union-attr]
+            if keep_stdin:
+                proc.stdin.flush()  # type: ignore[union-attr]
+            else:
+                proc.stdin.close()  # type: ignore[union-attr]
 
     def start_lab(self) -> None:
         self._spawn("lab", "lab", None, "lab_sim", [], [LAB])
 
-    def start_agents(self) -> list[str]:
-        """One process per controller node; returns their names (``agent-<i>`` or ``central``). The SCDMPC agents of
-        this machine are forked from one agent host (``lab.agent_start``), the others spawned one by one."""
+    def start_agent_host(self) -> None:
+        """Start the agent host of this machine's SCDMPC agents if they are forked (``lab.agent_start``), so that it
+        builds their solvers while the lab comes up; :meth:`start_agents` lets it fork them."""
+        if self._host_asked:
+            return
+        self._host_asked = True
         nodes = controller_nodes(self.spec.controller, self.spec.scenario.n)
         local = [n for n in nodes if n.is_agent and (self.inventory is None or self.inventory.host_of(n) is None)]
         if self.spec.cfg.lab.agent_start == "fork" and local and self.spec.controller == "scdmpc":
             self.subreaper = set_subreaper(True)
-        forked = local if self.subreaper else []
-        if forked:
-            self._start_agent_host(forked)
+        if self.subreaper:
+            self._start_agent_host(local)
+
+    def start_agents(self) -> list[str]:
+        """One process per controller node; returns their names (``agent-<i>`` or ``central``). The SCDMPC agents of
+        this machine are forked from the agent host (:meth:`start_agent_host`), the others spawned one by one."""
+        self.start_agent_host()
+        host = self.procs.get(AGENT_HOST)
+        if host is not None and host.stdin is not None:
+            with contextlib.suppress(BrokenPipeError):  # a host that died is reported by check_children
+                host.stdin.write(b"go\n")  # fork them once built: the router is up now
+                host.stdin.close()
+        forked = set(self.forked)
         names = []
-        for node in nodes:
+        for node in controller_nodes(self.spec.controller, self.spec.scenario.n):
             name = "central" if node == CENTRAL else f"agent-{node.vehicle}"
-            if node in forked:
+            if name in forked:
                 self.roles[name] = ("agent", node.vehicle)
                 self.placed[name] = LAB_HOST
             elif node == CENTRAL:
@@ -177,13 +195,14 @@ class Fleet:
         return names
 
     def _start_agent_host(self, nodes: list[Node]) -> None:
-        """The agent host (:mod:`agent.forkhost`): it builds the solvers, forks ``nodes`` and exits; the launcher,
-        a child subreaper, adopts the agents as they report themselves (:meth:`adopt`)."""
+        """The agent host (:mod:`agent.forkhost`): it builds the solvers, forks ``nodes`` once told to (``go`` on its
+        stdin) and exits; the launcher, a child subreaper, adopts the agents as they report themselves (:meth:`adopt`)."""
         read_fd, write_fd = os.pipe()
         try:
             self._spawn(AGENT_HOST, None, None, "agent.forkhost",
                         ["--ids", ",".join(str(n.vehicle) for n in nodes), "--logs", str(self.logs),
-                         "--report-fd", str(write_fd), "--parent", str(os.getpid())], nodes, pass_fds=(write_fd,))
+                         "--report-fd", str(write_fd), "--parent", str(os.getpid())], nodes, pass_fds=(write_fd,),
+                        keep_stdin=True)
         except FleetError:
             os.close(read_fd)
             raise
@@ -318,6 +337,9 @@ class Fleet:
         host = self.procs.get(AGENT_HOST)
         if host is None or self.host_reports is None:
             return
+        if host.stdin is not None and not host.stdin.closed:
+            with contextlib.suppress(BrokenPipeError):
+                host.stdin.close()  # not told to fork: a host that has built exits
         if host.poll() is None:
             host.send_signal(signal.SIGTERM)  # blocked while it forks: then it finishes forking and exits
             with contextlib.suppress(subprocess.TimeoutExpired):
@@ -334,6 +356,7 @@ class Fleet:
         spec, keys = self.spec, self.keys
         t0 = time.monotonic()
         self.start_lab()
+        self.start_agent_host()  # builds the solvers while the lab comes up
         self.say(f"lab started (pid {self.procs['lab'].pid}), router {spec.endpoint}, run {spec.run_id}")
         with open_session(spec.operator_config()) as session:
             self.wait_alive(session, [keys.lab_alive()], spec.cfg.lab.ready_timeout_s, "lab")
