@@ -1,5 +1,9 @@
+import os
 import sys
 
 from agent.process import main
 
-sys.exit(main())
+code = main()
+sys.stdout.flush()
+sys.stderr.flush()
+os._exit(code)  # at once: the session is closed and the log written; tearing the solvers down takes seconds
