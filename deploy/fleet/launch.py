@@ -167,9 +167,25 @@ class Fleet:
         nodes = controller_nodes(self.spec.controller, self.spec.scenario.n)
         local = [n for n in nodes if n.is_agent and (self.inventory is None or self.inventory.host_of(n) is None)]
         if self.spec.cfg.lab.agent_start == "fork" and local and self.spec.controller == "scdmpc":
-            self.subreaper = set_subreaper(True)
-        if self.subreaper:
-            self._start_agent_host(local)
+            self.subreaper = set_subreaper(True)  # False where impossible: then they are spawned
+        if not self.subreaper:
+            return
+        # it builds, forks them once told to (``go`` on its stdin) and exits; the launcher, a child subreaper, adopts
+        # the agents as they report themselves (:meth:`adopt`)
+        read_fd, write_fd = os.pipe()
+        try:
+            self._spawn(AGENT_HOST, None, None, "agent.forkhost",
+                        ["--ids", ",".join(str(n.vehicle) for n in local), "--logs", str(self.logs),
+                         "--report-fd", str(write_fd), "--parent", str(os.getpid())], local, pass_fds=(write_fd,),
+                        keep_stdin=True)
+        except FleetError:
+            os.close(read_fd)
+            raise
+        finally:
+            os.close(write_fd)
+        self.host_reports = HostReports(read_fd)
+        self.forked = [f"agent-{n.vehicle}" for n in local]
+        self.unadopted = set(self.forked)
 
     def start_agents(self) -> list[str]:
         """One process per controller node; returns their names (``agent-<i>`` or ``central``). The SCDMPC agents of
@@ -193,24 +209,6 @@ class Fleet:
                 self._spawn(name, "agent", node.vehicle, "agent", ["--id", str(node.vehicle)], [node])
             names.append(name)
         return names
-
-    def _start_agent_host(self, nodes: list[Node]) -> None:
-        """The agent host (:mod:`agent.forkhost`): it builds the solvers, forks ``nodes`` once told to (``go`` on its
-        stdin) and exits; the launcher, a child subreaper, adopts the agents as they report themselves (:meth:`adopt`)."""
-        read_fd, write_fd = os.pipe()
-        try:
-            self._spawn(AGENT_HOST, None, None, "agent.forkhost",
-                        ["--ids", ",".join(str(n.vehicle) for n in nodes), "--logs", str(self.logs),
-                         "--report-fd", str(write_fd), "--parent", str(os.getpid())], nodes, pass_fds=(write_fd,),
-                        keep_stdin=True)
-        except FleetError:
-            os.close(read_fd)
-            raise
-        finally:
-            os.close(write_fd)
-        self.host_reports = HostReports(read_fd)
-        self.forked = [f"agent-{n.vehicle}" for n in nodes]
-        self.unadopted = set(self.forked)
 
     def adopt(self) -> None:
         """Take over every forked agent that has reported its process."""
@@ -253,7 +251,15 @@ class Fleet:
         missing = set(tokens)
         built: dict[str, tuple[int, int, int]] = {}  # reporter -> (solvers built, of, agents it builds for)
         shown = Progress(what, not self.quiet and startup, unit="solver")
-        last_wait = 0.0
+        last_wait = [0.0]
+
+        def progressed() -> float:
+            """A start-up report came: show it, keep the lab waiting; the new deadline."""
+            shown(*_startup_progress(built, len(tokens)))
+            if time.monotonic() - last_wait[0] > 1.0:  # the lab gives up waiting for its start otherwise
+                last_wait[0] = time.monotonic()
+                session.put(self.keys.control(), b"wait")
+            return time.monotonic() + timeout_s
 
         def on_token(sample: Any) -> None:
             with contextlib.suppress(queue.Full):
@@ -273,8 +279,8 @@ class Fleet:
                 self.adopt()
                 reports = self.host_reports
                 while startup and reports is not None and not reports.built.empty():
-                    done, total = reports.built.get()
-                    self.events.put(("startup", AGENT_HOST, json.dumps({"built": done, "of": total}).encode()))
+                    built[AGENT_HOST] = (*reports.built.get(), len(self.forked))
+                    deadline = progressed()
                 for name in list(self.procs):
                     if name in self.reported_exits and name not in ("lab", AGENT_HOST):
                         raise FleetError(f"{name} exited before it was up; see {self.logs / (name + '.log')}")
@@ -289,12 +295,8 @@ class Fleet:
                 if kind == "alive" and "PUT" in data:
                     missing.discard(key)
                 elif kind == "startup" and (report := _startup_report(data)) is not None:
-                    built[key] = (*report, len(self.forked) if key == AGENT_HOST else 1)
-                    deadline = time.monotonic() + timeout_s
-                    shown(*_startup_progress(built, len(tokens)))
-                    if time.monotonic() - last_wait > 1.0:  # the lab gives up waiting for its start otherwise
-                        last_wait = time.monotonic()
-                        session.put(self.keys.control(), b"wait")
+                    built[key] = (*report, 1)
+                    deadline = progressed()
         finally:
             shown.close()
             for sub in subs:
