@@ -67,7 +67,6 @@ like one of the step) or an abort reason: all keep the committed plan.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -316,7 +315,7 @@ class CommittedAgent(SingleVehicleAgent):
 
     def begin_step(self, states_msg: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]:
         """Start a step: committed plans, conflicts, clusters; plans at once if nothing is to be waited for."""
-        t0 = time.perf_counter_ns()
+        t0 = self.solvers.work_clock_ns()
         self.result = None
         states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
@@ -330,7 +329,7 @@ class CommittedAgent(SingleVehicleAgent):
         for msg in self._early.pop(self.s.step, []):
             self.receive(msg)
         self._early = {k: v for k, v in self._early.items() if k > self.s.step}
-        self.s.compute_ns += time.perf_counter_ns() - t0
+        self.s.compute_ns += self.solvers.work_clock_ns() - t0
         return self._requests() + self.advance()
 
     def receive(self, msg: PlanMessage) -> list[PlanMessage]:
@@ -372,7 +371,7 @@ class CommittedAgent(SingleVehicleAgent):
             return self._hold("deadline", deadline_missed=True)
         if self._waiting_for():
             return []
-        t0 = time.perf_counter_ns()
+        t0 = self.solvers.work_clock_ns()
         if self.id not in s.committed or s.void:
             out = self._hold("hold void")
         elif self.id in s.parked:
@@ -386,7 +385,7 @@ class CommittedAgent(SingleVehicleAgent):
             ids = msg.vehicle_ids.tolist()
             plan = np.asarray(msg.plans[ids.index(self.id)], dtype=float)
             out = self._decide(plan, "hold" if msg.infeasible else "ok", held=msg.infeasible, depth=msg.round + 1)
-        s.compute_ns += time.perf_counter_ns() - t0
+        s.compute_ns += self.solvers.work_clock_ns() - t0
         self._stamp_time()
         return out
 

@@ -75,6 +75,7 @@ class SolverBank:
         self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
         self._ocps: dict[tuple[int, int, bool], MultiVehicleOcp] = {}
         self.source = SolverSource.from_config(cfg.controller)  # interpreted or compiled (agent/solvers.py)
+        self.build_ns = 0  # wall time spent building solvers so far (see work_clock_ns)
 
     def slots(self, m: int, tube: bool = False) -> int:
         """Obstacle slots of an m-vehicle problem (the committed variant's tube OCP: its hard slots)."""
@@ -89,13 +90,21 @@ class SolverBank:
             slots = self.slots(m, tube)  # as many solvers to build at start-up (agents are ready sooner)
         key = (m, slots, tube)
         if key not in self._ocps:
+            t0 = time.perf_counter_ns()
             descriptor = self.descriptor(*key) if self.source.mode != "off" else None
             ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube, source=self.source,
                                   descriptor=descriptor)
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
             self._ocps[key] = ocp
+            self.build_ns += time.perf_counter_ns() - t0
         return self._ocps[key]
+
+    def work_clock_ns(self) -> int:
+        """``time.perf_counter_ns()`` less the time spent building solvers: what an agent's computation is timed
+        with, so that a step that builds a solver on first use (the in-process simulation's bank is built lazily)
+        is not charged for the build."""
+        return time.perf_counter_ns() - self.build_ns
 
     def descriptor(self, m: int, slots: int, tube: bool) -> str:
         """The cheap name of problem (m, slots, tube) in the solver cache (:func:`agent.solvers.problem_descriptor`)."""
@@ -268,7 +277,7 @@ class ScdmpcAgent(SingleVehicleAgent):
     # -- public API ------------------------------------------------------------------------
     def begin_step(self, states_msg: VehicleStates, deadline_ns: int | None = None) -> list[PlanMessage]:
         """Start step ``states_msg.step``: graph, references, first solve; returns round-0 messages."""
-        t0 = time.perf_counter_ns()
+        t0 = self.solvers.work_clock_ns()
         self.result = None
         states_msg = states_at_step(states_msg, self.model)
         states = np.asarray(states_msg.states, dtype=float)
@@ -287,7 +296,7 @@ class ScdmpcAgent(SingleVehicleAgent):
         self._early = {k: v for k, v in self._early.items() if k > s.step}
         self._aborts = {k for k in self._aborts if k >= s.step}
         out = self._start_outer()
-        s.compute_ns += time.perf_counter_ns() - t0
+        s.compute_ns += self.solvers.work_clock_ns() - t0
         if self.result is not None:
             self._stamp_time()
             return out
@@ -312,7 +321,7 @@ class ScdmpcAgent(SingleVehicleAgent):
         s = self.s
         if self.result is not None or s is None:
             return []
-        t0 = time.perf_counter_ns()
+        t0 = self.solvers.work_clock_ns()
         out: list[PlanMessage] = []
         if s.step in self._aborts:
             out += self.abort_step("neighbour aborted")
@@ -332,7 +341,7 @@ class ScdmpcAgent(SingleVehicleAgent):
         if self.result is None and now_ns is not None and s.deadline_ns is not None and now_ns > s.deadline_ns:
             self._finish(apply=False, deadline_missed=True)
             out.append(self._message(PHASE_ABORT, 0))  # neighbours still waiting for me stop waiting
-        s.compute_ns += time.perf_counter_ns() - t0
+        s.compute_ns += self.solvers.work_clock_ns() - t0
         if self.result is not None:
             self._stamp_time()
         return out

@@ -50,6 +50,7 @@ from common.config import Config
 from common.errors import ProtocolError
 from common.messages import PlanMessage, VehicleStates
 from common.metrics import RunMetrics
+from common.model import VehicleModel
 from common.nodes import CENTRAL, Node
 from common.scenario import Scenario
 from lab_sim.core import Delivery, FinishedStep, LabCore, Relay
@@ -67,8 +68,11 @@ class SimOutcome:
 class InProcessBus:
     """Delivers each controller's messages to the agents of its sub-graph and keeps the virtual clocks."""
 
-    def __init__(self, controllers: list[Controller]):
+    def __init__(self, controllers: list[Controller], clock: Callable[[], int] = time.perf_counter_ns):
+        """clock: what the controllers' work is timed with [ns] (the agents' solver bank's work clock: no
+        solver build is charged)."""
         self.controllers = controllers
+        self.clock = clock
         self.by_vehicle = {c.node.vehicle: k for k, c in enumerate(controllers) if c.node.is_agent}
         self.messages = 0
 
@@ -90,9 +94,9 @@ class InProcessBus:
                 heapq.heappush(queue, (sent_ns, next(order), codec.encode(m)))
 
         for k, c in enumerate(self.controllers):
-            t0 = time.perf_counter_ns()
+            t0 = self.clock()
             out = c.begin_step(codec.decode(payload, VehicleStates))
-            clock[k] += time.perf_counter_ns() - t0
+            clock[k] += self.clock() - t0
             send(clock[k], out)
         while queue:
             stamp, _, raw = heapq.heappop(queue)
@@ -107,11 +111,11 @@ class InProcessBus:
                     send(stamp, c.receive(msg))
                     continue
                 clock[k] = max(clock[k], stamp)
-                t0 = time.perf_counter_ns()
+                t0 = self.clock()
                 out = c.receive(msg)
                 if advances_on(c.status(), msg):  # as the agent's shell and the modelled bus
                     out += c.advance()
-                clock[k] += time.perf_counter_ns() - t0
+                clock[k] += self.clock() - t0
                 send(clock[k], out)
         stalled = {str(c.node): c.status().waiting_for for c in self.controllers if c.result is None}
         if stalled:
@@ -253,13 +257,14 @@ class TimedBus:
                     self._push(d.due_ns, "command", -1, d)
 
 
-def build_controllers(kind: str, scenario: Scenario, cfg: Config,
-                      solve_log: dict[int, list[float]] | None = None) -> list[Controller]:
-    """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank."""
+def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dict[int, list[float]] | None = None,
+                      bank: SolverBank | None = None) -> list[Controller]:
+    """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank
+    (``bank``; None: one with every solver the fleet can need, built now)."""
     paths = scenario.paths(cfg)
     if kind == "cmpc":
         return [make_controller(kind, CENTRAL, paths, cfg, solve_log=solve_log)]
-    bank = SolverBank.for_fleet(cfg, scenario.n, solve_log)  # same problems for every agent: built once per process
+    bank = bank or SolverBank.for_fleet(cfg, scenario.n, solve_log)  # same problems for every agent
     return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
 
 
@@ -284,12 +289,16 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
     if controller not in ("scdmpc", "cmpc"):
         raise ValueError(f"unknown controller {controller!r}")
     core = LabCore(cfg, scenario, controller)
-    controllers = build_controllers(controller, scenario, cfg, solve_log)
+    # one bank for all agents, each solver built when first needed (a fleet of 16 uses about 16 of its 24) and not
+    # charged to the step that needs it (the bank's work clock); decisions do not depend on when a solver is built
+    bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log) if controller == "scdmpc" else None
+    controllers = build_controllers(controller, scenario, cfg, solve_log, bank)
     for c in controllers:
         core.agent_up(c.node)
     timing = timing_of(cfg)
     step_of = _ideal_step if timing == "ideal" else _modelled_step
-    bus: InProcessBus | TimedBus = InProcessBus(controllers) if timing == "ideal" else TimedBus(controllers, core, cfg)
+    clock = bank.work_clock_ns if bank is not None else time.perf_counter_ns
+    bus: InProcessBus | TimedBus = InProcessBus(controllers, clock) if timing == "ideal" else TimedBus(controllers, core, cfg)
     trajectory = [core.plant.states.copy()]
     for step in range(core.n_steps):
         done = step_of(bus, core, step, inspect)  # type: ignore[arg-type]

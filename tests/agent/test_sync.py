@@ -1,6 +1,8 @@
 """Synchronization: Metropolis weights make it an average; the distributed protocol reaches consensus
 on random connected graphs, terminates, and every agent of a component takes the same decision."""
 
+import time
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -117,6 +119,10 @@ class _FakeBank:
 
     def get(self, m, n_obstacles=0):
         return self.ocp
+
+    @staticmethod
+    def work_clock_ns():  # as SolverBank's: nothing is built here
+        return time.perf_counter_ns()
 
 
 @pytest.mark.parametrize("rule", ["owner", "metropolis"])

@@ -242,3 +242,24 @@ def test_the_modelled_bus_advances_a_controller_only_on_messages_that_can_let_it
     assert ctrl.got == [3, 4, 5]  # every message is taken
     assert len(ctrl.advanced) == 2  # the step's own and the previous step's, not step 3's
     assert bus.compute_ns[0] == 2 * round(cfg.sim.compute_base_ms * 1e6)  # two activations charged
+
+
+def test_the_in_process_agents_build_each_solver_when_first_needed_and_no_step_is_charged_for_it(monkeypatch):
+    import agent.protocol as protocol
+
+    build_s = 0.4  # every solver takes this much longer to build than it does
+    made: list[tuple[int, int]] = []
+    original = protocol.MultiVehicleOcp.__init__
+
+    def slow_build(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        made.append((self.m, self.k_obs))
+        time.sleep(build_s)
+
+    monkeypatch.setattr(protocol.MultiVehicleOcp, "__init__", slow_build)
+    cfg = build_config({}, ["sim.duration_s=6"])
+    out = simulate(_head_on(cfg), cfg, "scdmpc")
+    assert made and len(made) == len(set(made)), "each solver is built once"
+    # two vehicles alone never need the solvers with obstacle slots: only what a step asked for was built
+    assert len(made) < len(protocol.SolverBank.fleet_problems(cfg, 2))
+    assert out.summary["max_computation_time_ms"] < 1e3 * build_s, "no step is charged for a build"
