@@ -105,7 +105,10 @@ def test_simulated_fleet_matches_the_inprocess_sim_and_logs_everything(tmp_path)
         assert np.hypot(*(xy[src] - xy[dst])) < sending, (m.message.step, src, dst)
 
 
-RELAY_SPREAD_MS = 2.0  # the standard deviation of the lab's own added latency allowed on a shared machine
+# the standard deviation of the lab's own added latency allowed on a shared machine: loaded CI runs measured
+# 3.08 and 3.56 ms for the 2 ms WiFi jitter and 6.12 ms for the 4 ms Ethernet jitter; with 2.6 ms a jitter
+# applied twice (4 and 8 ms) still fails the bound
+RELAY_SPREAD_MS = 2.6
 
 
 def test_measured_delays_match_the_configured_delays(tmp_path):
@@ -123,8 +126,7 @@ def test_measured_delays_match_the_configured_delays(tmp_path):
         # jitter: robust standard deviation (IQR / 1.349 for a normal), insensitive to the rare
         # delivery the lab makes late when the machine is busy (that tail is the relay's added latency).
         # The relay's own latency spreads too, independently of the injected jitter, so they add in
-        # quadrature: up to RELAY_SPREAD_MS of it on a shared machine (CI once measured 3.08 ms for the
-        # 2 ms WiFi jitter, the stolen CPU time of that day; docs/fleet-results.md, the relay's floor)
+        # quadrature: up to RELAY_SPREAD_MS of it on a shared machine (docs/fleet-results.md, the relay's floor)
         q25, q75 = np.percentile(d, [25, 75])
         robust = (q75 - q25) / 1.349
         assert 0.7 * std < robust < math.hypot(1.4 * std, RELAY_SPREAD_MS), (kind, robust)
