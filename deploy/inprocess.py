@@ -260,11 +260,11 @@ class TimedBus:
 def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dict[int, list[float]] | None = None,
                       bank: SolverBank | None = None) -> list[Controller]:
     """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank
-    (``bank``; None: one with every solver the fleet can need, built now)."""
+    (``bank``, or a new one), which builds each solver when first needed."""
     paths = scenario.paths(cfg)
     if kind == "cmpc":
         return [make_controller(kind, CENTRAL, paths, cfg, solve_log=solve_log)]
-    bank = bank or SolverBank.for_fleet(cfg, scenario.n, solve_log)  # same problems for every agent
+    bank = bank or SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)  # the same problems for every agent
     return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
 
 
