@@ -28,6 +28,8 @@ from typing import Protocol
 
 import numpy as np
 
+from common import codec
+from common.activation import Activation, Part
 from common.messages import AgentMetrics, Command, PlanMessage, VehicleStates
 from common.model import SPEED, STEER, VehicleModel
 from common.nodes import Node
@@ -66,14 +68,6 @@ def states_at_step(msg: VehicleStates, model: VehicleModel) -> VehicleStates:
     z = np.asarray(msg.states, dtype=float)
     moved = model.rollout_many(z, z[:, None, SPEED:STEER + 1], msg.pose_age_ns * 1e-9)[:, 1]
     return replace(msg, states=moved, pose_age_ns=0)
-
-
-def answer_deadline_ns(period_ns: int, deadline_fraction: float, sent_ns: int, recv_ns: int) -> int:
-    """When the answer to a state list sent at ``sent_ns`` and received at ``recv_ns`` must leave: the
-    fraction of the period after the send, less the delay the state list took (the command goes back on
-    the same link, assumed as slow), so that it still reaches the vehicle in its period."""
-    sent = sent_ns if sent_ns <= recv_ns else recv_ns
-    return sent + int(period_ns * deadline_fraction) - (recv_ns - sent)
 
 
 @dataclass(frozen=True)
@@ -132,3 +126,31 @@ def advances_on(status: Status, msg: PlanMessage) -> bool:
     """Whether a received message can let the undecided step under way advance: one of its step, or a late one of
     the previous step (a commit the step waits for, committed variant)."""
     return not status.decided and msg.step in (status.step, status.step - 1)
+
+
+def activate(ctrl: Controller, act: Activation) -> list[Part]:
+    """What ``ctrl`` does with one event of the simulated time line (every driver of the modelled timing: the
+    in-process bus and the agent process in the lab's simulated clock); no parts: the event changed nothing (a
+    copy of a state list, a message kept for later, a deadline of a step already decided)."""
+    status = ctrl.status()
+    if act.kind == "state":
+        msg = codec.decode(act.payload, VehicleStates)
+        if not is_new_state_list(status, msg):
+            return []  # a copy or an overtaken list
+        parts = []
+        ending = end_superseded(ctrl, status)
+        if ending is not None:
+            parts.append(Part(ending, ctrl.solver_effort, ctrl.result))
+        out = ctrl.begin_step(msg, act.deadline_ns)
+        return [*parts, Part(out, ctrl.solver_effort, ctrl.result, begins_step=msg.step)]
+    if act.kind == "plan":
+        msg = codec.decode(act.payload, PlanMessage)
+        out = ctrl.receive(msg)  # an answer (a commit asked for again)
+        if advances_on(ctrl.status(), msg):  # as the agent's shell: only a message that can let its step advance
+            out += ctrl.advance(act.start_ns)
+        elif not out:
+            return []  # kept for later steps, or one of an older step; nothing to do now
+        return [Part(out, ctrl.solver_effort, ctrl.result)]
+    if status.decided or status.step != act.step:  # the deadline of a step that is decided or over
+        return []
+    return [Part(ctrl.advance(act.start_ns), ctrl.solver_effort, ctrl.result)]

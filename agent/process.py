@@ -22,10 +22,11 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.controller import Controller, advances_on, answer_deadline_ns, end_superseded, is_new_state_list
+from agent.controller import Controller, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common import codec, sanity
 from common.access import Credential, user_of
+from common.activation import answer_deadline_ns
 from common.errors import CodecError, ConfigError, ScdmpcError
 from common.keys import Keys
 from common.messages import PlanMessage, VehicleStates

@@ -30,19 +30,11 @@ import heapq
 import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-from agent.controller import (
-    Controller,
-    StepResult,
-    advances_on,
-    answer_deadline_ns,
-    end_superseded,
-    is_new_state_list,
-)
+from agent.controller import Controller, StepResult, activate, advances_on
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
@@ -53,8 +45,8 @@ from common.metrics import RunMetrics
 from common.model import VehicleModel
 from common.nodes import CENTRAL, Node
 from common.scenario import Scenario
-from lab_sim.core import Delivery, FinishedStep, LabCore, Relay
-from lab_sim.network import NetworkModel
+from lab_sim.core import FinishedStep, LabCore
+from lab_sim.timeline import Timeline
 
 
 @dataclass
@@ -124,137 +116,30 @@ class InProcessBus:
 
 
 class TimedBus:
-    """The lab's links and every controller's computation on the simulated time line (``sim.timing = "modelled"``)."""
+    """The controllers of this process driven by the simulated time line (``sim.timing = "modelled"``,
+    :class:`lab_sim.timeline.Timeline`): each activation the time line hands out runs on its controller here."""
 
     def __init__(self, controllers: list[Controller], core: LabCore, cfg: Config):
-        self.controllers, self.core, self.cfg = controllers, core, cfg
-        self.relay = Relay(NetworkModel(cfg.network))
-        self.index = {c.node: k for k, c in enumerate(controllers)}
-        self.events: list[tuple[int, int, str, int, Any]] = []  # (due [ns], order, kind, controller, item)
-        self._order = itertools.count()
-        n = len(controllers)
-        self.free_at = [0] * n  # when each compute node is done with what it has started
-        self.effort = [c.solver_effort for c in controllers]
-        self.compute_ns = [0] * n  # modelled computation in the controller's current step
-        self.solver_ns = [0] * n
-        self.answered = [True] * n  # its current step's commands have left
-        self.step_compute_ms: dict[int, float] = {}
-        self.messages = 0
-        self.timed = True
+        self.controllers = controllers
+        self.by_node = {c.node: c for c in controllers}
+        self.timeline = Timeline(core, cfg, [c.node for c in controllers], [c.solver_effort for c in controllers])
 
-    def _push(self, due_ns: int, kind: str, k: int, item: Any) -> None:
-        heapq.heappush(self.events, (due_ns, next(self._order), kind, k, item))
+    @property
+    def messages(self) -> int:
+        return self.timeline.messages
 
     def start_step(self, states_msg: VehicleStates, timed: bool = True) -> None:
-        """The lab sends the step's state list (over each controller's WiFi link); ``timed``: with deadlines."""
-        self.timed = timed
-        payload = codec.encode(states_msg)
-        for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns, self.cfg.lab.wifi_copies):
-            if isinstance(d, Delivery):
-                self._push(d.due_ns, "state", self.index[d.dst], d)
-                if not timed:
-                    self.answered[self.index[d.dst]] = False  # step 0 waits for it (a lost one: not)
+        self.timeline.start_step(states_msg, timed)
 
     def run_until(self, t_ns: int) -> None:
         """Handle every event due at or before ``t_ns``, in time order."""
-        while self.events and self.events[0][0] <= t_ns:
-            due, _, kind, k, item = heapq.heappop(self.events)
-            if kind == "command":
-                self._command(item, due, due)
-            else:
-                self._activate(k, due, kind, item)
-
-    def _command(self, d: Delivery, due: int, at_ns: int) -> None:
-        """A command reaches its vehicle at ``due`` on the link; the plant takes it as of ``at_ns``."""
-        self.relay.delivered(d, due)
-        self.core.apply_command(d.command, at_ns)  # type: ignore[attr-defined]
-
-    def _activate(self, k: int, due: int, kind: str, item: Any) -> None:
-        c = self.controllers[k]
-        start = max(due, self.free_at[k])
-        status = c.status()
-        out: list[PlanMessage] = []
-        if kind == "state":
-            self.relay.delivered(item, due)
-            msg = codec.decode(item.payload, VehicleStates)
-            if not is_new_state_list(status, msg):
-                return  # a copy or an overtaken list
-            ending = end_superseded(c, status)
-            if ending is not None:
-                self._emit(k, ending, start)
-            self.compute_ns[k] = self.solver_ns[k] = 0
-            self.answered[k] = False
-            deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)
-            out += c.begin_step(msg, deadline if self.timed else None)
-            if self.timed:
-                self._push(deadline, "tick", k, msg.step)
-        elif kind == "plan":
-            self.relay.delivered(item, due)
-            msg = codec.decode(item.payload, PlanMessage)
-            out += c.receive(msg)  # an answer (a commit asked for again)
-            if advances_on(c.status(), msg):  # as the agent's shell: only a message that can let its step advance
-                out += c.advance(start)
-            elif not out:
-                return  # kept for later steps, or one of an older step; nothing to do now
-        else:  # the deadline of step ``item``
-            if status.decided or status.step != item:
-                return
-            out += c.advance(start)
-        self._emit(k, out, start)
+        while (act := self.timeline.next(t_ns)) is not None:
+            self.timeline.finish(act, activate(self.by_node[act.node], act))
 
     def untimed_first_step(self) -> None:
-        """Step 0 before the clock starts (``lab.untimed_first_step``, as in the real-time lab): every event
-        until every controller has answered, its commands taken at time 0; then the time line starts
-        there (what is still on its way keeps its remaining delay)."""
-        t = 0
-        while self.events and not all(self.answered):
-            due, _, kind, k, item = heapq.heappop(self.events)
-            t = due
-            if kind == "command":
-                self._command(item, due, 0)
-            else:
-                self._activate(k, due, kind, item)
-        while self.events and self.events[0][2] == "command":  # the last answers' commands, still on their way
-            due, _, _, _, item = heapq.heappop(self.events)
-            self._command(item, due, 0)
-        self.events = [(max(due - t, 0), order, kind, k, item) for due, order, kind, k, item in self.events]
-        heapq.heapify(self.events)
-        self.free_at = [max(f - t, 0) for f in self.free_at]
-
-    def _emit(self, k: int, out: list[PlanMessage], start: int) -> None:
-        """Charge the activation's modelled time; its messages and (once decided) commands leave after it."""
-        c, sim = self.controllers[k], self.cfg.sim
-        effort, self.effort[k] = c.solver_effort - self.effort[k], c.solver_effort
-        solver_ns = int(round(sim.compute_per_work_us * effort * 1e3))
-        cost = int(round(sim.compute_base_ms * 1e6)) + solver_ns
-        self.compute_ns[k] += cost
-        self.solver_ns[k] += solver_ns
-        done = self.free_at[k] = start + cost
-        n = len(self.core.plant.states)
-        for m in out:
-            self.messages += 1
-            payload = codec.encode(m)
-            for d in self.relay.fabric(m.sender, m.vehicle_ids.tolist(), n, payload, done, done):
-                if isinstance(d, Delivery):
-                    target = self.index.get(d.dst)
-                    if target is None:
-                        self.relay.unmatched(d)
-                    else:
-                        self._push(d.due_ns, "plan", target, d)
-        if c.result is None or self.answered[k]:
-            return
-        self.answered[k] = True
-        r = c.result
-        r.metrics = replace(r.metrics, computation_time_ns=self.compute_ns[k], solver_time_ns=self.solver_ns[k])
-        step = r.metrics.step
-        self.step_compute_ms[step] = max(self.step_compute_ms.get(step, 0.0), self.compute_ns[k] * 1e-6)
-        self.core.add_metrics(c.node, r.metrics)
-        for cmd in r.commands:
-            payload = codec.encode(cmd)
-            for _ in range(self.cfg.lab.wifi_copies):  # each copy on its own; the plant takes the first
-                d = self.relay.command(cmd, payload, done, done)
-                if isinstance(d, Delivery):
-                    self._push(d.due_ns, "command", -1, d)
+        """Step 0 before the clock starts (:meth:`Timeline.next_untimed`)."""
+        while (act := self.timeline.next_untimed()) is not None:
+            self.timeline.finish(act, activate(self.by_node[act.node], act))
 
 
 def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dict[int, list[float]] | None = None,
@@ -309,7 +194,7 @@ def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callabl
             break
     summary = core.metrics.summary(scenario.seed)
     if isinstance(bus, TimedBus):
-        summary["network"] = bus.relay.stats.summary()
+        summary["network"] = bus.timeline.relay.stats.summary()
     return SimOutcome(summary=summary, metrics=core.metrics, trajectory=np.array(trajectory), messages=bus.messages)
 
 
@@ -345,4 +230,4 @@ def _modelled_step(bus: TimedBus, core: LabCore, step: int,
     if inspect:
         inspect(step, bus.controllers)
     return core.finish_step(substates, deadline_missed=bool(core.missing(step)),
-                            step_compute_ms=bus.step_compute_ms.pop(step, 0.0))
+                            step_compute_ms=bus.timeline.step_compute_ms.pop(step, 0.0))

@@ -236,12 +236,12 @@ def test_the_modelled_bus_advances_a_controller_only_on_messages_that_can_let_it
     for step in (3, 4, 5):
         msg = PlanMessage(sender=0, step=step, outer=0, round=0, phase=PHASE_COMMIT, vehicle_ids=np.array([0, 1]),
                           plans=np.zeros((1, 2, 5)), final=True)
-        (d,) = bus.relay.fabric(0, [1], 2, codec.encode(msg), 1000 * step, 1000 * step)
-        bus._push(d.due_ns, "plan", 0, d)
+        (d,) = bus.timeline.relay.fabric(0, [1], 2, codec.encode(msg), 1000 * step, 1000 * step)
+        bus.timeline._push(d.due_ns, "plan", 0, d)
     bus.run_until(10**12)
     assert ctrl.got == [3, 4, 5]  # every message is taken
     assert len(ctrl.advanced) == 2  # the step's own and the previous step's, not step 3's
-    assert bus.compute_ns[0] == 2 * round(cfg.sim.compute_base_ms * 1e6)  # two activations charged
+    assert bus.timeline.compute_ns[0] == 2 * round(cfg.sim.compute_base_ms * 1e6)  # two activations charged
 
 
 def test_the_in_process_agents_build_each_solver_when_first_needed_and_no_step_is_charged_for_it(monkeypatch):
