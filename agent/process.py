@@ -22,14 +22,15 @@ import time
 from dataclasses import replace
 from typing import Any
 
-from agent.controller import Controller, advances_on, end_superseded, is_new_state_list
+from agent.controller import Controller, activate, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common import codec, sanity
 from common.access import Credential, user_of
-from common.activation import answer_deadline_ns
+from common.activation import KINDS, Activation, answer_deadline_ns
+from common.config import fleet_modelled
 from common.errors import CodecError, ConfigError, ScdmpcError
 from common.keys import Keys
-from common.messages import PlanMessage, VehicleStates
+from common.messages import ActivationEvent, ActivationPart, PlanMessage, VehicleStates
 from common.nodes import CENTRAL, Node
 from common.runspec import RunSpec, process_input
 from common.transport import Inbox, open_session, reliable_publisher, stamp_now
@@ -63,6 +64,7 @@ class AgentShell:
         self.period_ns = int(self.cfg.controller.dt_s * self.cfg.lab.time_scale * 1e9)
         self._sent = True  # the current step's result has been sent (or there is no step yet)
         self._recv_ns = 0
+        self.modelled = fleet_modelled(self.cfg)  # the lab's time line drives this agent (ActivationEvent)
 
     def _say(self, text: str) -> None:
         print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
@@ -94,7 +96,8 @@ class AgentShell:
             except _StartAborted:
                 self._say("stopped while building the solvers")
                 return 0
-            state_sub = session.declare_subscriber(k.state(self.node), self.inbox.handler("state"))
+            state_sub = session.declare_subscriber(k.event(self.node) if self.modelled else k.state(self.node),
+                                                   self.inbox.handler("event" if self.modelled else "state"))
             if self.direct and self.node.is_agent:
                 self._subscribe(set())  # every link into this agent, before its token says it is up
             alive_sub = session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"))
@@ -103,6 +106,7 @@ class AgentShell:
             self.pub_plan = reliable_publisher(session, k.egress(self.node)) if self.node.is_agent else None
             self.pub_metrics = reliable_publisher(session, k.metrics(self.node))
             self.pub_cmd = {j: reliable_publisher(session, k.command(j)) for j in self.core.vehicles}
+            self.pub_part = reliable_publisher(session, k.part(self.node)) if self.modelled else None
             token = session.liveliness().declare_token(k.agent_alive(self.node))
             self._say(f"up (solvers built in {self.build_s:.2f} s), connected to {self.spec.endpoint}")
             try:
@@ -127,19 +131,58 @@ class AgentShell:
                 self._tick()
                 continue
             kind, key, payload, sent, recv, sample_kind = item
+            if kind == "event":
+                self._on_event(key, payload)
+                continue
             if kind == "state":
                 self._on_state(key, payload, recv, sent)
             elif kind == "plan":
                 self._on_plan(key, payload)
-            elif kind == "alive" and "DELETE" in sample_kind:
+            elif kind == "alive" and "DELETE" in sample_kind and not self.modelled:  # modelled: the lab's time line
                 self._on_lost(key)
             elif kind == "lab" and "DELETE" in sample_kind:
                 self._say("the lab is gone (its liveliness token); stopping")
                 return
             self._tick()
 
+    def _on_event(self, key: str, payload: bytes) -> None:
+        """Modelled timing: run one activation of the lab's time line (:func:`agent.controller.activate`) and send
+        what each part produced, then the part itself (the lab charges it and sends it on). The commands go once:
+        the lab's time line makes the WiFi copies."""
+        try:
+            ev = codec.decode(payload, ActivationEvent)
+            if ev.kind not in KINDS:
+                raise CodecError(f"an activation of kind {ev.kind!r}, expected one of {', '.join(KINDS)}")
+            parts = activate(self.core, Activation(self.node, ev.kind, ev.start_ns, ev.payload.tobytes(),
+                                                   ev.deadline_ns if ev.deadline_ns >= 0 else None, ev.step))
+        except CodecError as exc:
+            self._refused(key, str(exc))
+            ev, parts = None, []
+        step = self.core.status().step
+        if not parts:
+            self.pub_part.put(codec.encode(ActivationPart(  # type: ignore[union-attr]
+                sender=int(self.node.wire), step=step, seq=ev.seq if ev is not None else -1, part=0, last=True,
+                empty=True, messages=0, commands=0, metrics=0, effort=self.core.solver_effort)))
+            return
+        for n, part in enumerate(parts):
+            if part.begins_step is not None:
+                self._sent = False
+            self._publish(part.messages)
+            result, commands, metrics = part.result, 0, 0
+            if result is not None and not self._sent:
+                for cmd in result.commands:
+                    self.pub_cmd[cmd.vehicle_id].put(codec.encode(cmd), attachment=stamp_now())
+                self.pub_metrics.put(codec.encode(result.metrics), attachment=stamp_now())
+                self._sent, commands, metrics = True, len(result.commands), 1
+            self.pub_part.put(codec.encode(ActivationPart(  # type: ignore[union-attr]
+                sender=int(self.node.wire), step=step, seq=ev.seq, part=n, last=n == len(parts) - 1,  # type: ignore[union-attr]
+                empty=False, messages=len(part.messages), commands=commands, metrics=metrics, effort=part.effort,
+                begins_step=-1 if part.begins_step is None else part.begins_step)))
+
     def _tick(self) -> None:
-        """Let the protocol notice its deadline."""
+        """Let the protocol notice its deadline (not with modelled timing: the lab's time line says when)."""
+        if self.modelled:
+            return
         before = self.core.status()
         if before.decided or before.step < 0 or self._sent:
             return

@@ -8,10 +8,12 @@ child its own on standard input, never on a command line. The router (the lab's 
 authenticates every client with Zenoh user/password authentication and applies :func:`acl_rules`,
 which deny by default and allow:
 
-* agent i: put on its own keys (``P/agent/<i>/{plan,command,metrics,startup}``; in direct mode the links out of it,
-  ``P/eth/<i>/*``), its liveliness token; subscribe to its state list (``P/wifi/<i>/state``), the links
-  into it (``P/eth/*/<i>``) and the agents' and the lab's liveliness;
-* central: put every vehicle's command (``P/agent/*/command``) and its own metrics and startup; its state list;
+* agent i: put on its own keys (``P/agent/<i>/{plan,command,metrics,startup,part}``; in direct mode the links out
+  of it, ``P/eth/<i>/*``), its liveliness token; subscribe to its state list (``P/wifi/<i>/state``), its events of
+  the simulated time line (``P/timeline/<i>/event``), the links into it (``P/eth/*/<i>``) and the agents' and the
+  lab's liveliness;
+* central: put every vehicle's command (``P/agent/*/command``) and its own metrics, startup and parts; its state
+  list and its events;
 * operator: put ``P/lab/control`` and query ``P/lab/netem``; subscribe to anything of the run.
 
 The lab's own session is the router: what it publishes is not subject to the list. A client
@@ -128,10 +130,11 @@ def acl_rules(keys: Keys, nodes: list[Node], direct: bool = False) -> dict[str, 
 
     for node in nodes:
         if node == CENTRAL:
-            grant(user_of(node), [keys.all_commands(), keys.metrics(node), keys.startup(node)], [keys.state(node)], [keys.agent_alive(node)])
+            grant(user_of(node), [keys.all_commands(), keys.metrics(node), keys.startup(node), keys.part(node)],
+                  [keys.state(node), keys.event(node)], [keys.agent_alive(node)])
         else:
-            put = [keys.egress(node), keys.command(node.vehicle), keys.metrics(node), keys.startup(node)]
+            put = [keys.egress(node), keys.command(node.vehicle), keys.metrics(node), keys.startup(node), keys.part(node)]
             grant(user_of(node), put + ([f"{p}/eth/{node.name}/*"] if direct else []),
-                  [keys.state(node), f"{p}/eth/*/{node.name}"], [keys.agent_alive(node)])
+                  [keys.state(node), keys.event(node), f"{p}/eth/*/{node.name}"], [keys.agent_alive(node)])
     grant(OPERATOR, [keys.control()], [f"{p}/**"], [], (keys.netem(),))
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

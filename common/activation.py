@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from common.messages import PlanMessage
+from common.messages import AgentMetrics, Command, PlanMessage
 from common.nodes import Node
 
 KINDS = ("state", "plan", "tick")
@@ -40,6 +40,16 @@ class Activation:
     payload: bytes = b""
     deadline_ns: int | None = None
     step: int = -1
+    delivery: Any = None  # the lab's Delivery it hands over (a state list or a message; for the lab's log)
+
+
+@dataclass
+class Answer:
+    """A step's commands and metrics as a controller's shell sent them: the lab's form of a
+    :class:`~agent.controller.StepResult` (what :class:`Part` needs of it)."""
+
+    commands: tuple[Command, ...]
+    metrics: AgentMetrics
 
 
 @dataclass

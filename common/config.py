@@ -195,10 +195,12 @@ class SimConfig:
                                        "valid command (one that follows a command drives it to its end, at rest)",
                                        lo=0.01, hi=50.0)
     stop_at_formation: bool = _f(True, "-", "end the run as soon as the formation is reached")
-    timing: str = _f("auto", "-", "in-process runs: ideal (no network, each controller's computation measured), modelled "
-                     "(the [network] delays, jitter and loss and a modelled computation time, on the simulated time "
-                     "line: the same decisions on every machine) or auto (modelled if [network] has any delay, jitter "
-                     "or loss)", choices=("auto", "ideal", "modelled"))
+    timing: str = _f("auto", "-", "in-process runs and the fleet's simulated clock: ideal (in-process: no network, each "
+                     "controller's computation measured; the fleet: the delays emulated on the wall clock, decisions as "
+                     "without them), modelled (the [network] delays, jitter and loss and a modelled computation time, "
+                     "on the simulated time line: the same decisions on every machine, in-process and in the fleet) or "
+                     "auto (modelled if [network] has any delay, jitter or loss); the real-time clock ignores it",
+                     choices=("auto", "ideal", "modelled"))
     compute_base_ms: float = _f(3.0, "ms", "modelled timing: computation time of each activation of a controller (a "
                                 "message or state list handled) besides its solves (profiles: 3.4 ms of Python per "
                                 "4-vehicle agent step)", lo=0.0, hi=10_000.0)
@@ -464,7 +466,25 @@ def _int_or_error(text: str, where: str) -> int:
         raise ConfigError(f"{where}: expected an integer, got {text!r}") from None
 
 
+def timing_of(cfg: Config) -> str:
+    """The timing in force (``sim.timing``, with ``auto`` resolved: modelled if a link has a delay, jitter or loss)."""
+    if cfg.sim.timing != "auto":
+        return cfg.sim.timing
+    net = cfg.network
+    links = [net.wifi, net.eth, *net.links.values()]
+    return "modelled" if any(x.delay_ms or x.jitter_ms or x.loss for x in links) else "ideal"
+
+
+def fleet_modelled(cfg: Config) -> bool:
+    """Whether a fleet run puts its messages and computation on the simulated time line: the simulated clock, the
+    lab's fabric, and modelled timing in force (``auto`` with a delay, jitter or loss)."""
+    return cfg.lab.clock == "simulated" and cfg.lab.network == "fabric" and timing_of(cfg) == "modelled"
+
+
 def _check_consistency(cfg: Config) -> None:
+    if cfg.sim.timing == "modelled" and cfg.lab.clock == "simulated" and cfg.lab.network == "direct":
+        raise ConfigError("sim.timing = modelled needs lab.network = fabric in the simulated clock: the time line runs "
+                          "in the lab, and in direct mode the agents send to each other (set sim.timing = ideal or auto)")
     v = cfg.vehicle
     if v.rear_axle_to_cg_m > v.wheelbase_m:
         raise ConfigError("vehicle.rear_axle_to_cg_m must not exceed vehicle.wheelbase_m")

@@ -12,6 +12,8 @@ key                                    what
 ``P/eth/<q>/<i>``                      fabric -> agent i: agent q's messages (Ethernet link q->i)
 ``P/agent/<i>/metrics``                agent i -> lab: per-step metrics
 ``P/agent/<i>/startup``                agent i -> launcher: solvers built so far, while it starts (JSON)
+``P/timeline/<i>/event``               lab -> agent i, modelled timing: an event of the simulated time line
+``P/agent/<i>/part``                   agent i -> lab, modelled timing: what an event made it do
 ``P/alive/agent/<i>``, ``P/alive/lab``  liveliness tokens (``<i>``: a vehicle id or ``central``)
 ``P/lab/control``                      launcher -> lab: start / stop
 ``P/lab/netem``                        netem tool -> lab: change link settings (JSON)
@@ -77,6 +79,18 @@ class Keys:
 
     def all_metrics(self) -> str:
         return f"{self.prefix}/agent/*/metrics"
+
+    def event(self, node: Node | int) -> str:
+        return f"{self.prefix}/timeline/{_seg(node)}/event"
+
+    def all_events(self) -> str:
+        return f"{self.prefix}/timeline/*/event"
+
+    def part(self, node: Node | int) -> str:
+        return f"{self.prefix}/agent/{_seg(node)}/part"
+
+    def all_parts(self) -> str:
+        return f"{self.prefix}/agent/*/part"
 
     def startup(self, node: Node | int) -> str:
         return f"{self.prefix}/agent/{_seg(node)}/startup"

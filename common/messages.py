@@ -169,7 +169,57 @@ class StepRecord:
     schema: int = SCHEMA_VERSION
 
 
+def _no_payload() -> np.ndarray:
+    return np.zeros(0, dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class ActivationEvent:
+    """Lab -> controller, the simulated clock with modelled timing (``sim.timing``): handle one event of the
+    simulated time line (:class:`common.activation.Activation`) and answer with its :class:`ActivationPart` s.
+
+    seq: the lab's number of the activation (the answers name it); kind: "state", "plan" or "tick"; start_ns: the
+    simulated time the controller starts on it; deadline_ns: a state list's answer deadline (-1: none); payload:
+    (B,) uint8, the encoded state list or protocol message (empty for a tick); step: the lab's step (a tick: the
+    step whose deadline it is).
+    """
+
+    sender: str
+    step: int
+    seq: int
+    kind: str
+    start_ns: int
+    deadline_ns: int = -1
+    payload: np.ndarray = field(default_factory=_no_payload)
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class ActivationPart:
+    """Controller -> lab: part ``part`` of activation ``seq`` (:class:`common.activation.Part`), sent after what it
+    produced: ``messages`` protocol messages on the egress key and ``commands`` commands and ``metrics`` (0 or 1)
+    metrics on theirs. effort: the controller's solver effort after the part; begins_step: the step it began (-1:
+    none); last: the activation's last part; empty: the activation changed nothing (its only part, with nothing in
+    it)."""
+
+    sender: int
+    step: int
+    seq: int
+    part: int
+    last: bool
+    empty: bool
+    messages: int
+    commands: int
+    metrics: int
+    effort: float
+    begins_step: int = -1
+    round: int = 0
+    schema: int = SCHEMA_VERSION
+
+
 ARRAY_RANKS: dict[tuple[str, str], int] = {
+    ("ActivationEvent", "payload"): 1,
     ("VehicleStates", "states"): 2, ("VehicleStates", "controlled"): 1, ("VehicleStates", "command_steps"): 1,
     ("PlanMessage", "vehicle_ids"): 1, ("PlanMessage", "plans"): 3,
     ("Command", "inputs"): 2, ("Command", "plan"): 2,
@@ -179,4 +229,4 @@ ARRAY_RANKS: dict[tuple[str, str], int] = {
 """The number of dimensions of each array field (the JSON view writes arrays as nested lists)."""
 
 MESSAGE_TYPES: dict[str, type] = {cls.__name__: cls for cls in (VehicleStates, PlanMessage, Command, AgentMetrics,
-                                                                 StepRecord)}
+                                                                 StepRecord, ActivationEvent, ActivationPart)}

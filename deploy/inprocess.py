@@ -38,7 +38,7 @@ from agent.controller import Controller, StepResult, activate, advances_on
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
-from common.config import Config
+from common.config import Config, timing_of
 from common.errors import ProtocolError
 from common.messages import PlanMessage, VehicleStates
 from common.metrics import RunMetrics
@@ -151,15 +151,6 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dic
         return [make_controller(kind, CENTRAL, paths, cfg, solve_log=solve_log)]
     bank = bank or SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)  # the same problems for every agent
     return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
-
-
-def timing_of(cfg: Config) -> str:
-    """The in-process timing in force: ``sim.timing``, with ``auto`` resolved (modelled if the network is not ideal)."""
-    if cfg.sim.timing != "auto":
-        return cfg.sim.timing
-    net = cfg.network
-    links = [net.wifi, net.eth, *net.links.values()]
-    return "modelled" if any(x.delay_ms or x.jitter_ms or x.loss for x in links) else "ideal"
 
 
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,

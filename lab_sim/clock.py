@@ -4,6 +4,9 @@
   metrics for step k arrived, advance the plant by one period (reproducible; emulated delays cost
   wall time but change no decision). If nobody answers within twice ``lab.step_timeout_s`` (a
   message was lost on an emulated link), the step goes on without it, counted as a deadline miss.
+  With modelled timing (``sim.timing``, :func:`common.config.fleet_modelled`: ``auto`` with any delay,
+  jitter or loss) the lab runs the simulated time line instead (:mod:`lab_sim.modelled`): the delays,
+  losses, computation times and deadlines decide, as in ``scdmpc sim``.
 * ``realtime`` - wall-clock periods of dt x time_scale; the plant advances in its 50 Hz sub-steps
   as wall time passes and follows whatever command arrived; an answer that arrives after its
   period is a deadline miss. With ``lab.untimed_first_step`` the clock starts once every agent
@@ -39,17 +42,24 @@ def run(lab: Any) -> None:
         lab.pump(time.time_ns() + 50_000_000)
     if lab.stop_requested:
         return
-    if lab.cfg.lab.clock == "simulated":
+    if lab.modelled is not None:
+        lab.modelled.run()
+    elif lab.cfg.lab.clock == "simulated":
         run_simulated(lab)
     else:
         run_realtime(lab)
+
+
+def record_truth(lab: Any, now: int) -> None:
+    """Record the current step's true states (the state list with the plant's states), stamped ``now``."""
+    lab.recorder.write(lab.keys.truth(), codec.encode(lab.core.truth), link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
 
 
 def publish_states(lab: Any, step: int) -> None:
     """Begin ``step`` in the core and send its state list over the WiFi links (the recorder gets the true states)."""
     payload = codec.encode(lab.core.begin_step(step))
     now = time.time_ns()
-    lab.recorder.write(lab.keys.truth(), codec.encode(lab.core.truth), link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
+    record_truth(lab, now)
     lab.schedule(lab.relay.state_list(lab.core.state_targets(), payload, now, lab.cfg.lab.wifi_copies), now)
 
 
@@ -101,11 +111,14 @@ def run_realtime(lab: Any) -> None:
             return
 
 
-def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool) -> bool:
-    """Record the current step (log, viewers, progress); True when the run is over."""
+def finish_step(lab: Any, substates: list[np.ndarray], deadline_missed: bool, step_compute_ms: float | None = None,
+                log_ns: int | None = None) -> bool:
+    """Record the current step (log, viewers, progress), stamped ``log_ns`` (default: now); True when the run is
+    over. step_compute_ms: the step's computation time (modelled timing; default: from the agents' metrics)."""
     core = lab.core
-    done = core.finish_step(substates, deadline_missed, lab.inbox.overflows, oversized=lab.inbox.oversized)
-    record, now = done.record, time.time_ns()
+    done = core.finish_step(substates, deadline_missed, lab.inbox.overflows, step_compute_ms=step_compute_ms,
+                            oversized=lab.inbox.oversized)
+    record, now = done.record, time.time_ns() if log_ns is None else log_ns
     payload = codec.encode(record)
     lab.recorder.write(lab.keys.step_record(), payload, link="sim", src="lab", dst="recorder", publish_ns=now, log_ns=now)
     lab.viewer_pub.put(payload)  # for viewers (the live view); no agent subscribes

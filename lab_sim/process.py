@@ -38,17 +38,20 @@ import zenoh
 
 from common import codec
 from common.access import Credential, acl_rules, dictionary_file
+from common.config import fleet_modelled
 from common.errors import CodecError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
-from common.nodes import LAB, Node, controller_nodes
+from common.nodes import CENTRAL, LAB, Node, controller_nodes
 from common.runspec import RunSpec
 from common.transport import STAMP, Inbox, open_session, reliable_publisher, session_config, viewer_publisher
 from lab_sim import clock
 from lab_sim.core import CommandDelivery, Delivery, Dropped, LabCore, PlanDelivery, Relay, StateDelivery, lab_summary
+from lab_sim.modelled import ModelledShell
 from lab_sim.netem import NetemService
 from lab_sim.network import MALFORMED_KEYS, NetworkModel, eth_link
 from lab_sim.recorder import McapRecorder
+from lab_sim.timeline import Timeline
 
 MALFORMED_RECORD_BYTES = 256  # of a malformed payload, recorded (the log grows at most this much per message)
 
@@ -61,6 +64,12 @@ class LabProcess:
         self.keys = Keys(spec.run_id)
         self.core = LabCore(self.cfg, spec.scenario, spec.controller, keep_steps=False)
         self.relay = Relay(NetworkModel(self.cfg.network))
+        # modelled timing in the simulated clock: the lab runs the simulated time line, and its relay is the time line's
+        self.timeline: Timeline | None = None
+        if fleet_modelled(self.cfg):
+            self.timeline = Timeline(self.core, self.cfg, controller_nodes(spec.controller, spec.scenario.n), keep_log=True)
+            self.relay = self.timeline.relay
+        self.modelled = ModelledShell(self) if self.timeline is not None else None
         self.inbox = Inbox.for_config(self.cfg.lab.inbox_capacity, self.cfg.lab)
         self.events: list[tuple[int, int, Delivery]] = []  # (due wall ns, seq, delivery) heap
         self._seq = itertools.count()
@@ -94,7 +103,7 @@ class LabProcess:
                 k = self.keys
                 subs = [session.declare_subscriber(key, self.inbox.handler(kind)) for kind, key in
                         (("plan", k.all_egress()), ("command", k.all_commands()), ("metrics", k.all_metrics()),
-                         ("control", k.control()))]
+                         ("control", k.control()), *((("part", k.all_parts()),) if self.modelled else ()))]
                 if self.cfg.lab.network == "direct":  # the agents send to each other: the lab listens and records
                     subs.append(session.declare_subscriber(k.all_links(), self.inbox.handler("direct")))
                 subs.append(session.liveliness().declare_subscriber(k.all_agents_alive(), self.inbox.handler("alive"),
@@ -103,7 +112,7 @@ class LabProcess:
                 # links: a subscriber of the lab's own would make every link look subscribed (the matching status of
                 # a delivery); there access control refuses a forger, and the receiving agent checks the sender.
                 subs += [session.declare_subscriber(key, self.inbox.handler("foreign"), allowed_origin=zenoh.Locality.REMOTE)
-                         for key in (f"{k.prefix}/wifi/*/state", k.progress(), k.step_record(), k.truth())]
+                         for key in (f"{k.prefix}/wifi/*/state", k.all_events(), k.progress(), k.step_record(), k.truth())]
                 self.netem = NetemService(session, k.netem(), self.relay.network,
                                           emulated_eth=self.cfg.lab.network == "fabric")
                 self.viewer_pub = viewer_publisher(session, k.step_record())
@@ -158,19 +167,23 @@ class LabProcess:
             now = time.time_ns()
             while self.events and self.events[0][0] <= now:
                 self._deliver(heapq.heappop(self.events)[2])
-            for change in self.netem.serve(self.sim_now_ns()):
-                self.say(f"netem: {change['change']}")
-                self.recorder.write_json(self.keys.netem(), change, schema="scdmpc.NetemChange", log_ns=change["time_ns"],
-                                         src="netem", dst="lab")
-            if os.getppid() != self.parent_pid:
-                self.say("launcher is gone; stopping")
-                self.request_stop("the launcher is gone")
+            self.housekeeping()
             if now >= until_ns or self.stop_requested:
                 return
             wait_ns = min(until_ns, self.events[0][0]) - now if self.events else until_ns - now
             item = self.inbox.get(wait_ns / 1e9)
             if item is not None:
                 self._handle(*item)
+
+    def housekeeping(self) -> None:
+        """Between messages: serve link changes (``scdmpc netem``) and notice the launcher's end."""
+        for change in self.netem.serve(self.sim_now_ns()):
+            self.say(f"netem: {change['change']}")
+            self.recorder.write_json(self.keys.netem(), change, schema="scdmpc.NetemChange", log_ns=change["time_ns"],
+                                     src="netem", dst="lab")
+        if os.getppid() != self.parent_pid:
+            self.say("launcher is gone; stopping")
+            self.request_stop("the launcher is gone")
 
     def _handle(self, kind: str, key: str, payload: bytes, sent_ns: int | None, recv: int, sample_kind: str) -> None:
         sent = sent_ns if sent_ns is not None else recv
@@ -202,6 +215,8 @@ class LabProcess:
             self._on_command(key, payload, sent, recv)
         elif kind == "metrics":
             self._on_metrics(key, payload, sent, recv)
+        elif kind == "part" and self.modelled is not None:
+            self.modelled.on_part(key, payload, sent, recv)
 
     def _on_plan(self, key: str, payload: bytes, sent: int, recv: int) -> None:
         src = self.keys.agent_of(key)
@@ -212,6 +227,8 @@ class LabProcess:
         problem = self.core.plan_problem(src, msg)
         if problem:
             return self.malformed(key, problem, payload, sent, recv)
+        if self.modelled is not None:
+            return self.modelled.take(Node.agent(src), "messages", msg)  # type: ignore[arg-type]
         self.schedule(self.relay.fabric(src, msg.vehicle_ids.tolist(), self.core.n, payload, sent, recv), recv)
 
     def _on_direct(self, key: str, payload: bytes, sent: int, recv: int) -> None:
@@ -240,6 +257,9 @@ class LabProcess:
         problem = self.core.command_problem(self.keys.agent_of(key), cmd)
         if problem:
             return self.malformed(key, problem, payload, sent, recv)
+        if self.modelled is not None:
+            owner = CENTRAL if self.spec.controller == "cmpc" else Node.agent(cmd.vehicle_id)
+            return self.modelled.take(owner, "commands", cmd)
         self.schedule([self.relay.command(cmd, payload, sent, recv)], recv)
 
     def _on_metrics(self, key: str, payload: bytes, sent: int, recv: int) -> None:
@@ -251,6 +271,8 @@ class LabProcess:
         problem = self.core.metrics_problem(node, m)
         if problem:
             return self.malformed(key, problem, payload, sent, recv)
+        if self.modelled is not None:
+            return self.modelled.take(node, "metrics", m)  # type: ignore[arg-type]
         self.core.add_metrics(node, m)  # type: ignore[arg-type]
         self.recorder.write(key, payload, link="sim", src=node.path, dst="lab", publish_ns=sent, log_ns=recv)  # type: ignore[union-attr]
 

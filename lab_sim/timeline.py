@@ -26,7 +26,7 @@ from common.activation import Activation, Part, answer_deadline_ns
 from common.config import Config
 from common.messages import AgentMetrics, VehicleStates
 from common.nodes import Node
-from lab_sim.core import Delivery, LabCore, Relay
+from lab_sim.core import Delivery, Dropped, LabCore, Relay
 from lab_sim.network import NetworkModel
 
 
@@ -34,8 +34,10 @@ class Timeline:
     """The events of the simulated time line: deliveries on the lab's links, deadlines, and each controller's
     compute node (when it is free, what its current step has cost)."""
 
-    def __init__(self, core: LabCore, cfg: Config, nodes: list[Node], efforts: list[float] | None = None):
-        """nodes: the controllers; efforts: their ``solver_effort`` so far (0 for new controllers)."""
+    def __init__(self, core: LabCore, cfg: Config, nodes: list[Node], efforts: list[float] | None = None,
+                 keep_log: bool = False):
+        """nodes: the controllers; efforts: their ``solver_effort`` so far (0 for new controllers); keep_log: keep
+        every delivery and drop in :attr:`log` for the driver to record (the lab process)."""
         self.core, self.cfg = core, cfg
         self.relay = Relay(NetworkModel(cfg.network))
         self.nodes = list(nodes)
@@ -52,6 +54,12 @@ class Timeline:
         self.messages = 0  # protocol messages the controllers sent
         self.timed = True
         self._untimed_t = 0
+        self.log: list[tuple[Delivery | Dropped, int]] | None = [] if keep_log else None  # (delivery or drop, at [ns])
+
+    def _note(self, event: Delivery | Dropped, at_ns: int) -> Delivery | Dropped:
+        if self.log is not None:
+            self.log.append((event, at_ns))
+        return event
 
     def _push(self, due_ns: int, kind: str, k: int, item: Any) -> None:
         heapq.heappush(self.events, (due_ns, next(self._order), kind, k, item))
@@ -61,7 +69,9 @@ class Timeline:
         self.timed = timed
         payload = codec.encode(states_msg)
         for d in self.relay.state_list(self.core.state_targets(), payload, states_msg.sim_time_ns, self.cfg.lab.wifi_copies):
-            if isinstance(d, Delivery) and d.dst in self.index:
+            if isinstance(d, Dropped):
+                self._note(d, states_msg.sim_time_ns)
+            elif d.dst in self.index:
                 self._push(d.due_ns, "state", self.index[d.dst], d)
                 if not timed:
                     self.answered[self.index[d.dst]] = False  # step 0 waits for it (a lost one: not)
@@ -98,7 +108,7 @@ class Timeline:
 
     def _command(self, d: Delivery, due: int, at_ns: int) -> None:
         """A command reaches its vehicle at ``due`` on the link; the plant takes it as of ``at_ns``."""
-        self.relay.delivered(d, due)
+        self.relay.delivered(self._note(d, due), due)  # type: ignore[arg-type]
         self.core.apply_command(d.command, at_ns)  # type: ignore[attr-defined]
 
     def _activation(self, k: int, due: int, kind: str, item: Any) -> Activation:
@@ -106,11 +116,11 @@ class Timeline:
         node = self.nodes[k]
         if kind == "tick":
             return Activation(node, kind, start, step=item)
-        self.relay.delivered(item, due)
+        self.relay.delivered(self._note(item, due), due)
         deadline = None
         if kind == "state" and self.timed:
             deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)
-        return Activation(node, kind, start, item.payload, deadline)
+        return Activation(node, kind, start, item.payload, deadline, delivery=item)
 
     def finish(self, act: Activation, parts: list[Part]) -> list[AgentMetrics]:
         """Charge the parts of ``act`` on its controller's compute node and send what they sent; the metrics of a
@@ -142,12 +152,14 @@ class Timeline:
             self.messages += 1
             payload = codec.encode(m)
             for d in self.relay.fabric(m.sender, m.vehicle_ids.tolist(), n, payload, done, done):
-                if isinstance(d, Delivery):
-                    target = self.index.get(d.dst)
-                    if target is None:
-                        self.relay.unmatched(d)
-                    else:
-                        self._push(d.due_ns, "plan", target, d)
+                if isinstance(d, Dropped):
+                    self._note(d, done)
+                    continue
+                target = self.index.get(d.dst)
+                if target is None:
+                    self._note(self.relay.unmatched(d), done)
+                else:
+                    self._push(d.due_ns, "plan", target, d)
         r = part.result
         if r is None or self.answered[k]:
             return None
@@ -162,4 +174,6 @@ class Timeline:
                 d = self.relay.command(cmd, payload, done, done)
                 if isinstance(d, Delivery):
                     self._push(d.due_ns, "command", -1, d)
+                else:
+                    self._note(d, done)
         return r.metrics

@@ -7,7 +7,9 @@ controller (:func:`agent.factory.make_controller`: the SCDMPC agent, or the cent
 ``--agent central``) and drives it through the same interface as the process shell: a state list begins a step, each
 message is received and the protocol advanced. Wall-clock events of the run are inputs too: a
 step the agent ended on its deadline, or aborted because a neighbour's liveliness token went, is
-ended the same way at the same point. Steps are re-executed from step 0 (warm starts carry over),
+ended the same way at the same point. A run with modelled timing (:mod:`lab_sim.modelled`) recorded the events
+of its simulated time line instead (``P/timeline/<node>/event``): the rerun hands the controller those, in order,
+through :func:`agent.controller.activate`, as the agent process did. Steps are re-executed from step 0 (warm starts carry over),
 outputs are compared in the chosen range, and the first difference is reported with its step,
 protocol round and field. Computation and solver times are not compared.
 """
@@ -22,10 +24,20 @@ from typing import Any
 
 import numpy as np
 
-from agent.controller import Controller, advances_on, end_superseded, is_new_state_list
+from agent.controller import Controller, activate, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
+from common.activation import Activation
 from common.errors import ConfigError
-from common.messages import PHASE_ABORT, PHASE_COMMIT, RESEND_PHASES, AgentMetrics, Command, PlanMessage, VehicleStates
+from common.messages import (
+    PHASE_ABORT,
+    PHASE_COMMIT,
+    RESEND_PHASES,
+    ActivationEvent,
+    AgentMetrics,
+    Command,
+    PlanMessage,
+    VehicleStates,
+)
 from common.nodes import CENTRAL, Node
 from deploy.logs.reader import LogError, RunLog, open_run_log
 
@@ -167,13 +179,14 @@ class _Rerun:
         self.compared = self.messages = self.steps_run = 0
         self.current = -1
 
-    def collect(self, out: list[PlanMessage]) -> None:
-        """Keep what the controller sent in the current step, and its result once there."""
+    def collect(self, out: list[PlanMessage], result: Any = False) -> None:
+        """Keep what the controller sent in the current step, and its result once there (``result``: the one it
+        had then, default: its result now)."""
         box = self.ours.setdefault(self.current, StepOutputs())
         for m in out:
             if len(m.vehicle_ids) > 1 and m.phase not in RESEND_PHASES:  # a message for nobody is not relayed
                 box.messages[(m.outer, m.phase, m.round)] = m
-        result = self.ctrl.result
+        result = self.ctrl.result if result is False else result
         if result is not None and box.metrics is None:
             for cmd in result.commands:
                 box.commands[cmd.vehicle_id] = cmd
@@ -245,6 +258,22 @@ class _Rerun:
         self.wall_events()
         return self.check(self.current) if 0 <= self.current < self.hi else None
 
+    def run_events(self, node: Node, events: list[ActivationEvent]) -> Divergence | None:
+        """Modelled timing: the recorded events of the time line, each run as the agent process ran it."""
+        for ev in events:
+            if ev.kind == "state" and ev.step >= self.hi:
+                break
+            act = Activation(node, ev.kind, ev.start_ns, ev.payload.tobytes(), ev.deadline_ns if ev.deadline_ns >= 0 else None,
+                             ev.step)
+            for part in activate(self.ctrl, act):
+                if part.begins_step is not None:
+                    if self.current >= 0 and (d := self.check(self.current)):
+                        return d
+                    self.current = part.begins_step
+                    self.steps_run += 1
+                self.collect(part.messages, part.result)
+        return self.check(self.current) if 0 <= self.current < self.hi else None
+
 
 def rerun(log: RunLog, node: Node, steps: tuple[int, int] | None = None, tol: float = 0.0) -> RerunResult:
     """Re-execute controller ``node`` (an agent, or CENTRAL for CMPC) on its recorded inputs; see module docstring."""
@@ -254,10 +283,11 @@ def rerun(log: RunLog, node: Node, steps: tuple[int, int] | None = None, tol: fl
         raise ConfigError(f"--agent {node.name}: the run's controller is {log.controller} with {n} vehicles "
                           f"(use {expected})")
     inputs, recorded = recorded_io(log, node)
+    events = [m.message for m in log.messages if m.topic == log.keys.event(node) and isinstance(m.message, ActivationEvent)]
     if not inputs:
         raise LogError(f"{log.path}: no state list delivered to {node} is in the log")
     r = _Rerun(log, node, recorded, steps if steps is not None else (0, 1 << 62), tol)
-    divergence = r.run(inputs)
+    divergence = r.run_events(node, events) if events else r.run(inputs)
     notes = list(log.notes)
     if r.compared == 0 and divergence is None:
         notes.append(f"no step of the range {r.lo}:{r.hi} is in the log")

@@ -22,6 +22,7 @@ from common import codec
 from common.config import build_config
 from common.keys import Keys
 from common.messages import VehicleStates
+from common.nodes import Node
 from common.runspec import RunSpec
 from common.scenario import formation
 from common.transport import free_tcp_port, open_session, reliable_put, session_config
@@ -112,7 +113,8 @@ RELAY_SPREAD_MS = 2.6
 
 
 def test_measured_delays_match_the_configured_delays(tmp_path):
-    summary, out = _run(tmp_path, 3, 1, ["network.eth.delay_ms=20", "network.eth.jitter_ms=4",
+    # the lab's relay on the wall clock (sim.timing = ideal; with auto the delays would go on the simulated time line)
+    summary, out = _run(tmp_path, 3, 1, ["network.eth.delay_ms=20", "network.eth.jitter_ms=4", "sim.timing=ideal",
                                           "network.wifi.delay_ms=10", "network.wifi.jitter_ms=2", "sim.duration_s=6"])
     _assert_all_gone(summary)
     _, msgs = read_log(out / "run.mcap")
@@ -133,6 +135,39 @@ def test_measured_delays_match_the_configured_delays(tmp_path):
     # decisions do not depend on wall-clock delays in simulated mode
     ref, _ = _run(tmp_path / "ref", 3, 1, ["sim.duration_s=6"])
     assert summary["path_deviation_m"] == pytest.approx(ref["path_deviation_m"], rel=1e-9)
+
+
+MODELLED = ["network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10", "network.wifi.jitter_ms=2",
+            "network.eth.loss=0.1", "network.wifi.loss=0.1"]
+
+
+@pytest.mark.parametrize("controller, n, seed", [("scdmpc", 4, 1), ("cmpc", 3, 2)])
+def test_delays_and_loss_on_the_simulated_time_line_give_the_in_process_runs_decisions(tmp_path, controller, n, seed):
+    # sim.timing = auto with delays and loss: the lab runs the in-process run's time line, the agents its activations
+    overrides = [*MODELLED, "sim.duration_s=8"]
+    summary, out = _run(tmp_path, n, seed, overrides, controller=controller)
+    _assert_all_gone(summary)
+    cfg = build_config({}, overrides)
+    ref = simulate(formation(n, seed, cfg), cfg, controller).summary
+    assert ref["network"]["messages_dropped"]["wifi"] > 0  # the case has losses
+    assert {k: summary[k] for k in ref} == ref  # every key, computation times and network statistics too
+    # the log is on the simulated clock: the recorded delays are the modelled ones, and each controller's
+    # events are there
+    info, msgs = read_log(out / "run.mcap")
+    assert (max(m.log_ns for m in msgs) - min(m.log_ns for m in msgs)) / 1e9 == pytest.approx(summary["steps"] * 0.2, abs=0.05)
+    wifi = [(m.log_ns - m.publish_ns) / 1e6 for m in msgs if m.link == "wifi"]
+    assert np.median(wifi) == pytest.approx(10.0, abs=0.5)
+    keys = Keys(info.metadata["scdmpc.run"]["run_id"])
+    node = "central" if controller == "cmpc" else "0"
+    assert any(m.topic == keys.event(Node.parse(node)) for m in msgs)
+    assert cli_main(["rerun", str(out / "run.mcap"), "--agent", node]) == 0
+
+
+def test_an_agent_killed_on_the_simulated_time_line_leaves_the_others_driving(tmp_path):
+    summary, _ = _run(tmp_path, 4, 2, [*MODELLED, "sim.duration_s=10"], kills=[(1, 10)])
+    _assert_all_gone(summary)
+    assert summary["agents_lost"] == ["1"]
+    assert summary["steps"] == 50 and summary["collisions"] == 0
 
 
 def test_loss_is_counted_and_survived_in_real_time(tmp_path):

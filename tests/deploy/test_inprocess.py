@@ -97,7 +97,7 @@ def test_modelled_timing_is_deterministic_to_the_last_digit(controller):
 
 
 def test_auto_timing_is_ideal_without_delays_and_modelled_with_any():
-    from deploy.inprocess import timing_of
+    from common.config import timing_of
 
     assert timing_of(build_config({}, [])) == "ideal"
     assert timing_of(build_config({}, ["network.eth.loss=0.01"])) == "modelled"

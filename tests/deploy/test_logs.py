@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -46,8 +47,17 @@ def _fleet_run(tmp_path_factory, name: str, n: int, seed: int, overrides: list[s
 
 @pytest.fixture(scope="module")
 def simulated_run(tmp_path_factory):
+    # the delays emulated on the wall clock (sim.timing = ideal): the agents' inputs are the deliveries on the links
     return _fleet_run(tmp_path_factory, "sim_fleet", 4, 1,
-                      ["network.eth.delay_ms=2", "network.eth.jitter_ms=1", "network.wifi.delay_ms=1"])
+                      ["network.eth.delay_ms=2", "network.eth.jitter_ms=1", "network.wifi.delay_ms=1", "sim.timing=ideal"])
+
+
+@pytest.fixture(scope="module")
+def modelled_run(tmp_path_factory):
+    # the simulated time line (sim.timing = auto with delays and loss): the agents' inputs are the recorded events
+    return _fleet_run(tmp_path_factory, "modelled_fleet", 3, 1,
+                      ["network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10",
+                       "network.eth.loss=0.1", "network.wifi.loss=0.05", "sim.duration_s=8"])
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +65,7 @@ def realtime_run(tmp_path_factory):
     return _fleet_run(tmp_path_factory, "rt_fleet", 3, 2, ["lab.clock=realtime", "lab.time_scale=2", "network.eth.delay_ms=3"])
 
 
-@pytest.mark.parametrize("which", ["simulated_run", "realtime_run"])
+@pytest.mark.parametrize("which", ["simulated_run", "realtime_run", "modelled_run"])
 def test_report_reproduces_the_runs_own_summary(which, request, tmp_path, capsys):
     out, summary = request.getfixturevalue(which)
     assert main(["report", str(out / "run.mcap"), "--out", str(tmp_path / "rep")]) == 0
@@ -104,7 +114,8 @@ def test_rerun_reproduces_agents_that_asked_for_lost_commits_again(tmp_path_fact
     from common.messages import PHASE_RESEND, PHASE_RESENT, PlanMessage
 
     out, summary = _fleet_run(tmp_path_factory, "lossy_fleet", 3, 1, ["network.eth.loss=0.3", "network.eth.delay_ms=2",
-                                                                     "sim.duration_s=4", "lab.step_timeout_s=0.5"])
+                                                                     "sim.duration_s=4", "lab.step_timeout_s=0.5",
+                                                                     "sim.timing=ideal"])
     assert summary["collisions"] == 0
     _, msgs = read_log(out / "run.mcap")
     phases = {m.message.phase for m in msgs if isinstance(m.message, PlanMessage) and m.link == "eth"}
@@ -158,6 +169,38 @@ def test_rerun_catches_a_deliberately_altered_message(simulated_run, tmp_path, c
         text = capsys.readouterr().out
         assert f"agent {agent}: DIVERGES at step {target['step']}," in text and "field" in text, text
     assert "field plans" in text and "max abs difference 0.01" in text
+
+
+def test_rerun_of_a_modelled_run_replays_its_events_and_catches_an_altered_one(modelled_run, tmp_path):
+    out, summary = modelled_run
+    log = open_run_log(out / "run.mcap")
+    for agent in range(3):
+        result = rerun(log, Node.agent(agent))
+        assert result.divergence is None, (agent, result.divergence)
+        assert result.steps_compared == summary["steps"]
+    keys = log.keys
+    target = {"done": False, "step": None}
+
+    def alter(topic: str, data: bytes) -> bytes | None:
+        # 1 cm on one predicted position of the first plan that cluster leader 0 made for agent 1 (which it applies)
+        if target["done"] or topic != keys.event(1):
+            return None
+        ev = codec.decode(data)
+        if ev.kind != "plan":
+            return None
+        msg = codec.decode(ev.payload.tobytes())
+        if msg.sender != 0 or msg.phase != PHASE_CLUSTER or 1 not in msg.vehicle_ids.tolist():
+            return None
+        target.update(done=True, step=msg.step)
+        plans = msg.plans.copy()
+        plans[list(msg.vehicle_ids).index(1), 5, 0] += 0.01
+        payload = codec.encode(PlanMessage(**{**msg.__dict__, "plans": plans}))
+        return codec.encode(replace(ev, payload=np.frombuffer(payload, dtype=np.uint8)))
+
+    _rewrite(out / "run.mcap", tmp_path / "altered.mcap", alter)
+    assert target["done"]
+    d = rerun(open_run_log(tmp_path / "altered.mcap"), Node.agent(1)).divergence
+    assert d is not None and d.step == target["step"] and d.field == "plans" and "max abs difference 0.01" in d.rerun, d
 
 
 def test_replay_schedule_orders_filters_and_renames(simulated_run):
