@@ -481,6 +481,14 @@ def fleet_modelled(cfg: Config) -> bool:
     return cfg.lab.clock == "simulated" and cfg.lab.network == "fabric" and timing_of(cfg) == "modelled"
 
 
+def fleet_timing(cfg: Config) -> str:
+    """A fleet run's timing, as its summary names it: ``modelled`` (:func:`fleet_modelled`), ``realtime`` (the
+    real-time clock) or ``ideal`` (the simulated clock that waits for every answer)."""
+    if cfg.lab.clock == "realtime":
+        return "realtime"
+    return "modelled" if fleet_modelled(cfg) else "ideal"
+
+
 def _check_consistency(cfg: Config) -> None:
     if cfg.sim.timing == "modelled" and cfg.lab.clock == "simulated" and cfg.lab.network == "direct":
         raise ConfigError("sim.timing = modelled needs lab.network = fabric in the simulated clock: the time line runs "

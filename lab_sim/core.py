@@ -301,11 +301,14 @@ class LabCore:
 
 def lab_summary(metrics: RunMetrics, seed: int | None, *, clock: str, time_scale: float, lost: list[Node],
                 stats: NetStats, network: NetworkConfig, recorded_messages: int,
-                losses: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+                losses: list[dict[str, Any]] | None = None, timing: str | None = None) -> dict[str, Any]:
     """The lab's summary: the run's figures and the network's (the lab process and the report alike).
-    ``losses``: the lab's liveliness events (an agent lost or back, with the step and simulated time)."""
+    ``losses``: the lab's liveliness events (an agent lost or back, with the step and simulated time); ``timing``:
+    :func:`common.config.fleet_timing` of the run."""
     summary = metrics.summary(seed)
     summary["clock"] = clock
+    if timing is not None:
+        summary["timing"] = timing
     summary["time_scale"] = time_scale
     summary["agents_lost"] = sorted(x.name for x in lost)
     if losses is not None:

@@ -144,10 +144,13 @@ class ModelledShell:
         box = self.pending.get(node)
         if box is None:
             return None
-        box["parts"] = [p for p in box["parts"] if p.seq == seq]  # an answer to an activation given up: dropped
+        for p in [p for p in box["parts"] if p.seq != seq]:  # the late answer to an activation given up: dropped, with
+            for w in ("messages", "commands", "metrics"):  # what it counts (sent before it)
+                _take(box[w], getattr(p, w))
+        box["parts"] = [p for p in box["parts"] if p.seq == seq]
         got: list[ActivationPart] = sorted(box["parts"], key=lambda p: p.part)
-        if not got or not any(p.last for p in got):
-            return None
+        if not got or not got[-1].last or [p.part for p in got] != list(range(len(got))):
+            return None  # a part is still on its way
         if got[0].empty:
             box["parts"].clear()
             return []

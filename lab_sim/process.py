@@ -38,7 +38,7 @@ import zenoh
 
 from common import codec
 from common.access import Credential, acl_rules, dictionary_file
-from common.config import fleet_modelled
+from common.config import fleet_modelled, fleet_timing
 from common.errors import CodecError
 from common.keys import Keys
 from common.messages import AgentMetrics, Command, PlanMessage
@@ -118,7 +118,7 @@ class LabProcess:
                 self.viewer_pub = viewer_publisher(session, k.step_record())
                 token = session.liveliness().declare_token(k.lab_alive())
                 self.say(f"router on {self.listen}, run {self.spec.run_id}, {self.core.n} vehicles, "
-                         f"{self.spec.controller}, clock {self.cfg.lab.clock}")
+                         f"{self.spec.controller}, clock {self.cfg.lab.clock}, timing {fleet_timing(self.cfg)}")
                 try:
                     clock.run(self)
                 finally:
@@ -134,7 +134,7 @@ class LabProcess:
         summary = lab_summary(self.core.metrics, self.spec.scenario.seed, clock=self.cfg.lab.clock,
                               time_scale=self.cfg.lab.time_scale, lost=sorted(self.core.lost), stats=self.relay.stats,
                               network=self.relay.network.cfg, recorded_messages=self.recorder.messages,
-                              losses=self.core.losses)
+                              losses=self.core.losses, timing=fleet_timing(self.cfg))
         summary["stopped_early"] = self.stopped_early
         summary["foreign_messages"] = self.foreign
         return summary

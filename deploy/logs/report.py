@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from common.config import fleet_timing
 from common.errors import ConfigError
 from common.files import write_atomic, write_json_atomic
 from common.messages import AgentMetrics, StepRecord
@@ -96,7 +97,7 @@ def recompute(log: RunLog) -> Recomputed:
     stats.dropped["oversized"] = records[-1].oversized
     summary = lab_summary(metrics, log.scenario.seed, clock=log.clock, time_scale=log.time_scale,
                           lost=[Node.from_wire(x) for x in records[-1].lost], stats=stats, network=network.cfg,
-                          recorded_messages=len(log.messages))
+                          recorded_messages=len(log.messages), timing=fleet_timing(log.cfg))
     if log.truncated:
         summary["log_truncated"] = True
         notes.append(f"summary of steps 0..{records[-1].step} (the last complete step record); recorded_messages "
