@@ -490,9 +490,6 @@ def fleet_timing(cfg: Config) -> str:
 
 
 def _check_consistency(cfg: Config) -> None:
-    if cfg.sim.timing == "modelled" and cfg.lab.clock == "simulated" and cfg.lab.network == "direct":
-        raise ConfigError("sim.timing = modelled needs lab.network = fabric in the simulated clock: the time line runs "
-                          "in the lab, and in direct mode the agents send to each other (set sim.timing = ideal or auto)")
     v = cfg.vehicle
     if v.rear_axle_to_cg_m > v.wheelbase_m:
         raise ConfigError("vehicle.rear_axle_to_cg_m must not exceed vehicle.wheelbase_m")

@@ -508,6 +508,9 @@ def _check_options(cfg: Config, scenario: Scenario, controller: str, kills: list
     if cfg.lab.network == "direct" and any(s.delay_ms or s.jitter_ms or s.loss for s in eth):
         raise ConfigError("--network direct: the agents' messages go over the real network, which the lab does not "
                           "emulate; remove the network.eth settings (the WiFi ones still apply)")
+    if cfg.lab.network == "direct" and cfg.lab.clock == "simulated" and cfg.sim.timing == "modelled":
+        raise ConfigError("--network direct with sim.timing = modelled: the simulated time line runs in the lab's "
+                          "fabric, and in direct mode the agents send to each other (set sim.timing = auto or ideal)")
     for ident, step in kills:
         if controller != "scdmpc" or not 0 <= ident < scenario.n:
             raise ConfigError(f"--kill-agent {ident}: expected an agent id 0..{scenario.n - 1} of an scdmpc fleet")

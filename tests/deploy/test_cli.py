@@ -110,6 +110,7 @@ def test_scenario_file_run(tmp_path):
     ["launch", "--vehicles", "3", "--set", "lab.step_timeout_s=1e300"],
     ["launch", "--vehicles", "3", "--set", "sim.duration_s=0"],
     ["launch", "--vehicles", "3", "--kill-agent", "1@500"],
+    ["launch", "--vehicles", "3", "--network", "direct", "--set", "sim.timing=modelled"],
 ])
 def test_launch_bad_options_exit_2_with_one_line_and_start_nothing(tmp_path, capsys, argv):
     out = tmp_path / "out"
