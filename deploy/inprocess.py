@@ -11,17 +11,19 @@ encoded and decoded by the codec; a message goes to every agent of its sender's 
   controller (its own compute time, plus waiting for the messages it needed) gives the time each would
   have taken on its own compute node: a step's computation time is the slowest controller's. Decisions
   are deterministic for a given seed; only the measured times vary.
-* ``modelled`` (:class:`TimedBus`): every message on the simulated time line. The state lists,
-  the agents' messages and the commands go through the lab core's :class:`~lab_sim.core.Relay`
-  (the ``[network]`` delays, jitter and loss, seeded as in the lab); each controller is one compute
-  node that handles one event at a time, and each activation costs a modelled time
-  (``sim.compute_base_ms`` plus ``sim.compute_per_work_us`` per solver iteration and decision
-  variable, see :data:`agent.ocp.SOLVER_WORK_WEIGHT`), so its answers leave later; the agents' deadlines (``controller.deadline_fraction``
-  of the period, less the state list's delay) fall on the same line, and a command reaches the
-  plant when it arrives (at the next 50 Hz sub-step; one that arrives after its first period is
-  refused, as in the lab). With ``lab.untimed_first_step`` step 0 is decided before the clock
-  starts, as in the real-time lab. Nothing depends on the machine's speed: the same seed gives the same
-  run everywhere, for any N and any delay.
+* ``modelled`` (:class:`TimedBus`): every message on the simulated time line
+  (:class:`lab_sim.timeline.Timeline`, the lab's own; the fleet's simulated clock runs the same one with each
+  agent in its own process, :mod:`lab_sim.modelled`). The state lists, the agents' messages and the commands go
+  through the lab core's :class:`~lab_sim.core.Relay` (the ``[network]`` delays, jitter and loss, seeded as in
+  the lab); each controller is one compute node that handles one event at a time
+  (:func:`agent.controller.activate`), and each activation costs a modelled time (``sim.compute_base_ms`` plus
+  ``sim.compute_per_work_us`` per solver iteration and decision variable, see
+  :data:`agent.ocp.SOLVER_WORK_WEIGHT`), so its answers leave later; the agents' deadlines
+  (``controller.deadline_fraction`` of the period, less the state list's delay) fall on the same line, and a
+  command reaches the plant when it arrives (at the next 50 Hz sub-step; one that arrives after its first period
+  is refused, as in the lab). With ``lab.untimed_first_step`` step 0 is decided before the clock starts, as in the
+  real-time lab. Nothing depends on the machine's speed: the same seed gives the same run everywhere, for any N
+  and any delay.
 """
 
 from __future__ import annotations
