@@ -100,6 +100,11 @@ class SolverBank:
             self.build_ns += time.perf_counter_ns() - t0
         return self._ocps[key]
 
+    def serves(self, cfg: Config) -> bool:
+        """Whether this bank's solvers are those of ``cfg`` (every setting that enters a problem, and how solvers are
+        built, in its controller and vehicle sections), so that a run of ``cfg`` may use them."""
+        return cfg.controller == self.cfg.controller and cfg.vehicle == self.cfg.vehicle
+
     def work_clock_ns(self) -> int:
         """``time.perf_counter_ns()`` less the time spent building solvers: what an agent's computation is timed
         with, so that a step that builds a solver on first use (the in-process simulation's bank is built lazily)

@@ -11,6 +11,7 @@ import argparse
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from common.config import Config, describe, load_config
 from common.errors import ConfigError, ScdmpcError
@@ -136,7 +137,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg, scenario = prepare_run(args)
     prepare_solvers(cfg, args.controller, scenario.n, args.quiet)
     progress = Progress(f"{args.controller} x{scenario.n}", not args.quiet)
-    outcome = simulate(scenario, cfg, args.controller, progress)
+    outcome = simulate(scenario, cfg, args.controller, progress, bank=args.solvers)
     progress.close()
     args.out.mkdir(parents=True, exist_ok=True)
     summary = dict(outcome.summary)
@@ -300,12 +301,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, solvers: Any = None) -> int:
+    """``scdmpc ARGV``; its exit status. solvers: an SCDMPC solver bank built already, for ``sim`` (a run forked from
+    the experiment's run host, :mod:`deploy.study.runhost`); None: the run builds its own."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # usage errors (status 2) and --help (status 0)
         return int(exc.code or 0)
+    args.solvers = solvers
     try:
         with sigterm_as_interrupt():  # terminated: stop the processes started and write what is there, as on Ctrl-C
             return int(args.func(args))

@@ -157,19 +157,25 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dic
 
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
              solve_log: dict[int, list[float]] | None = None,
-             inspect: Callable[[int, list[Controller]], None] | None = None) -> SimOutcome:
+             inspect: Callable[[int, list[Controller]], None] | None = None,
+             bank: SolverBank | None = None) -> SimOutcome:
     """Closed-loop run of ``controller`` ("scdmpc" or "cmpc") on ``scenario``; see module docstring.
 
     progress(done_steps, total_steps) is called after every step; solve_log, if given, collects
     every OCP solve time [s] by number of vehicles in the OCP; inspect(step, controllers), if given,
-    sees every controller at the end of each step (tests check invariants on their results).
+    sees every controller at the end of each step (tests check invariants on their results); bank: the
+    agents' solvers built already (the experiment's run host), used if they are this config's
+    (:meth:`SolverBank.serves`) and no solve_log is asked for; otherwise a new bank, built as needed.
     """
     if controller not in ("scdmpc", "cmpc"):
         raise ValueError(f"unknown controller {controller!r}")
     core = LabCore(cfg, scenario, controller)
     # one bank for all agents, each solver built when first needed (a fleet of 16 uses about 16 of its 24) and not
     # charged to the step that needs it (the bank's work clock); decisions do not depend on when a solver is built
-    bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log) if controller == "scdmpc" else None
+    if controller != "scdmpc":
+        bank = None
+    elif bank is None or solve_log is not None or not bank.serves(cfg):
+        bank = SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)
     controllers = build_controllers(controller, scenario, cfg, solve_log, bank)
     for c in controllers:
         core.agent_up(c.node)

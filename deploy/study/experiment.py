@@ -1,7 +1,8 @@
 """``scdmpc experiment``: a grid of runs (controllers x vehicles x seeds x network settings).
 
-Every run is a child process (``scdmpc sim`` for ``--runtime inprocess``, ``scdmpc launch`` for
-``--runtime fleet``) writing into ``DIR/runs/<run id>/``; a run is finished when its
+Every run is a child process (``scdmpc sim`` for ``--runtime inprocess``, forked by default from the run host that
+built the SCDMPC solvers once, :mod:`deploy.study.runhost`; ``scdmpc launch`` for ``--runtime fleet``) writing into
+``DIR/runs/<run id>/``; a run is finished when its
 ``summary.json`` exists, so an interrupted experiment continues where it stopped and never redoes
 a finished run (a run that crashed is tried again). Up to ``--jobs`` runs go in parallel. At the
 end (and on Ctrl-C, for what is finished) the results are collected into ``DIR/results.csv`` (one
@@ -36,7 +37,9 @@ from common.families import GENERATORS, family_scenario
 from common.files import write_atomic, write_json_atomic
 from deploy.args import int_list, interrupts_held, positive_int, seconds
 from deploy.fleet.launch import PROJECT_ROOT, child_env
+from deploy.progress import Progress
 from deploy.study import results
+from deploy.study.hosted import RunHost
 
 NETWORK_AXES = ("eth_delay_ms", "eth_jitter_ms", "wifi_delay_ms", "wifi_jitter_ms", "loss")
 NETWORK_FLAGS = {"eth_delay_ms": "--eth-delay", "eth_jitter_ms": "--eth-jitter", "wifi_delay_ms": "--wifi-delay",
@@ -137,6 +140,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controllers", type=_controllers, default=("cmpc", "scdmpc"), help="default cmpc,scdmpc")
     p.add_argument("--runtime", choices=("inprocess", "fleet"), default="inprocess",
                    help="inprocess: `scdmpc sim` per run (default); fleet: `scdmpc launch` per run (MCAP log kept)")
+    p.add_argument("--start", choices=("fork", "spawn"), default="fork",
+                   help="in-process runs: fork (default) every run from one host process that builds the SCDMPC solvers "
+                        "once, or spawn each as a new scdmpc sim process that builds its own (the same results)")
     p.add_argument("--jobs", type=positive_int, default=None,
                    help="runs in parallel (default: the core count in-process, 1 for the fleet)")
     p.add_argument("--duration", type=seconds, default=None, help="simulated seconds per run (default sim.duration_s)")
@@ -227,12 +233,15 @@ def is_finished(run_dir: Path) -> bool:
 class Runner:
     """Runs the grid in parallel child processes; see the module docstring."""
 
-    def __init__(self, spec: ExperimentSpec, out: Path, jobs: int, quiet: bool):
+    def __init__(self, spec: ExperimentSpec, out: Path, jobs: int, quiet: bool, start: str = "spawn"):
+        """start: ``fork`` (in-process runs forked from the run host, :mod:`deploy.study.runhost`) or ``spawn``."""
         self.spec, self.out, self.jobs, self.quiet = spec, out, jobs, quiet
+        self.fork = start == "fork" and spec.runtime == "inprocess"
         # one thread per run: the runs are the parallelism, and timing must not fight hidden BLAS threads
         self.env = child_env(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        self.running: dict[str, tuple[subprocess.Popen, RunParams, float, Any]] = {}
+        self.running: dict[str, tuple[Any, RunParams, float, Any]] = {}  # (Popen or HostedRun, run, start, log)
         self.failed: list[str] = []
+        self.host: RunHost | None = None
 
     def say(self, text: str) -> None:
         if not self.quiet:
@@ -246,17 +255,37 @@ class Runner:
         # a stop (Ctrl-C, SIGTERM) that came while the child is started but not yet in self.running would leave it
         # behind (seen in CI): the stop waits until it is registered, then the cleanup finds it
         with interrupts_held():
-            proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=self.env, cwd=str(PROJECT_ROOT),
-                                    start_new_session=True)
+            if self.host is not None:
+                log.close()  # the forked run writes it itself
+                proc: Any = self.host.start(run.run_id, run_command(self.spec, run, run_dir)[3:], run_dir / "run.log")
+                log = None
+            else:
+                proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, env=self.env, cwd=str(PROJECT_ROOT),
+                                        start_new_session=True)
             self.running[run.run_id] = (proc, run, time.monotonic(), log)
+
+    def _start_host(self, todo: list[RunParams]) -> None:
+        """The run host, its SCDMPC solvers built for the largest fleet of ``todo``; on failure every run is spawned."""
+        vehicles = max((r.vehicles for r in todo if r.controller == "scdmpc"), default=0)
+        self.host = RunHost(self.out / "runs", vehicles, self.spec.config, list(self.spec.overrides), self.env,
+                            PROJECT_ROOT, self.out / "runhost.log")
+        progress = Progress(f"building the SCDMPC solvers of {vehicles} vehicles once for every run", not self.quiet,
+                            unit="solver")
+        ready = self.host.wait_ready(progress)
+        progress.close()
+        if not ready:
+            self.say(f"the run host failed (see {self.out / 'runhost.log'}): every run is its own process")
+            self.host.close()
+            self.host = None
 
     def _reap(self, done: int, total: int, t_start: float) -> int:
         for run_id, (proc, _run, t0, log) in list(self.running.items()):
             code = proc.poll()
             if code is None:
                 continue
-            log.close()
+            if log is not None:
+                log.close()
             del self.running[run_id]
             run_dir = self.out / "runs" / run_id
             wall = time.monotonic() - t0
@@ -283,6 +312,8 @@ class Runner:
         total, done, t_start = len(todo), 0, time.monotonic()
         pending = list(todo)
         try:
+            if self.fork and pending:
+                self._start_host(pending)
             while pending or self.running:
                 while pending and len(self.running) < self.jobs:
                     self._start(pending.pop(0))
@@ -299,7 +330,10 @@ class Runner:
                     with contextlib.suppress(ProcessLookupError, PermissionError):
                         os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
-                log.close()
+                if log is not None:
+                    log.close()
+            if self.host is not None:
+                self.host.close()
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -312,7 +346,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     grid = spec.grid()
     todo = [r for r in grid if not is_finished(out / "runs" / r.run_id)]
     jobs = args.jobs or ((os.cpu_count() or 1) if spec.runtime == "inprocess" else 1)
-    runner = Runner(spec, out, jobs, args.quiet)
+    runner = Runner(spec, out, jobs, args.quiet, args.start)
     if len(todo) < len(grid):
         runner.say(f"resuming: {len(grid) - len(todo)} of {len(grid)} runs already finished in {out}")
     runner.say(f"{len(todo)} runs to do, {jobs} in parallel ({spec.runtime})")

@@ -97,6 +97,20 @@ def test_a_fleet_delay_sweep_keeps_each_runs_log(tmp_path, capsys):
     assert (out / "fig_delay_sweep.png").is_file()
 
 
+def test_runs_forked_from_the_run_host_give_the_summaries_of_spawned_runs(tmp_path):
+    argv = ["experiment", "--vehicles", "3", "--seeds", "1", "--eth-delay", "10", "--loss", "0.05", "--duration", "6",
+            "--no-figures", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "fork")]) == 0
+    assert main([*argv, "--start", "spawn", "--out", str(tmp_path / "spawn")]) == 0
+    for run in ("scdmpc-n3-s1-eth10-loss0.05", "cmpc-n3-s1-eth10-loss0.05"):
+        forked, spawned = (json.loads((tmp_path / m / "runs" / run / "summary.json").read_text()) for m in ("fork", "spawn"))
+        assert forked == spawned, run  # modelled timing: every key, computation times too
+    log = (tmp_path / "fork" / "runs" / "scdmpc-n3-s1-eth10-loss0.05" / "run.log").read_text()
+    assert "forked with the SCDMPC solvers built once" in log
+    assert "solvers built in" in (tmp_path / "fork" / "runhost.log").read_text()
+    assert not (tmp_path / "spawn" / "runhost.log").exists()
+
+
 def _children_of_sweep(out) -> list[int]:
     """Pids of the processes whose command line names the sweep's run directories (its runs)."""
     pids = []
@@ -111,9 +125,10 @@ def _children_of_sweep(out) -> list[int]:
     return pids
 
 
-def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path):
+@pytest.mark.parametrize("start", ["fork", "spawn"])
+def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path, start):
     """SIGTERM (a scheduler's cancel, ``kill``) does what Ctrl-C does: the running runs are stopped, none is left
-    behind, the table of the finished ones is written, exit status 130."""
+    behind (forked runs and their host neither), the table of the finished ones is written, exit status 130."""
     import signal
     import subprocess
     import sys
@@ -121,13 +136,13 @@ def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path
 
     out = tmp_path / "sweep"
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "experiment", "--controllers", "scdmpc",
-                             "--vehicles", "4", "--seeds", "1-3", "--duration", "120", "--jobs", "1",
+                             "--vehicles", "4", "--seeds", "1-3", "--duration", "120", "--jobs", "1", "--start", start,
                              "--set", "sim.stop_at_formation=false", "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while not _children_of_sweep(out) and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.1)
+        while not list(out.glob("runs/*/run.log")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)  # a run has started
         children = _children_of_sweep(out)
         assert children, "the sweep started no run"
         proc.send_signal(signal.SIGTERM)
