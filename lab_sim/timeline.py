@@ -50,6 +50,7 @@ class Timeline:
         self.compute_ns = [0] * n  # modelled computation in the controller's current step
         self.solver_ns = [0] * n
         self.answered = [True] * n  # its current step's commands have left
+        self.step_of = [-1] * n  # the step each controller is in (the last it began)
         self.step_compute_ms: dict[int, float] = {}
         self.messages = 0  # protocol messages the controllers sent
         self.timed = True
@@ -72,7 +73,7 @@ class Timeline:
             if isinstance(d, Dropped):
                 self._note(d, states_msg.sim_time_ns)
             elif d.dst in self.index:
-                self._push(d.due_ns, "state", self.index[d.dst], d)
+                self._push(d.due_ns, "state", self.index[d.dst], (d, states_msg.step))
                 if not timed:
                     self.answered[self.index[d.dst]] = False  # step 0 waits for it (a lost one: not)
 
@@ -82,8 +83,8 @@ class Timeline:
             due, _, kind, k, item = heapq.heappop(self.events)
             if kind == "command":
                 self._command(item, due, due)
-                continue
-            return self._activation(k, due, kind, item)
+            elif (act := self._activation(k, due, kind, item)) is not None:
+                return act
         return None
 
     def next_untimed(self) -> Activation | None:
@@ -95,8 +96,8 @@ class Timeline:
             self._untimed_t = due
             if kind == "command":
                 self._command(item, due, 0)
-                continue
-            return self._activation(k, due, kind, item)
+            elif (act := self._activation(k, due, kind, item)) is not None:
+                return act
         while self.events and self.events[0][2] == "command":  # the last answers' commands, still on their way
             due, _, _, _, item = heapq.heappop(self.events)
             self._command(item, due, 0)
@@ -111,16 +112,24 @@ class Timeline:
         self.relay.delivered(self._note(d, due), due)  # type: ignore[arg-type]
         self.core.apply_command(d.command, at_ns)  # type: ignore[attr-defined]
 
-    def _activation(self, k: int, due: int, kind: str, item: Any) -> Activation:
+    def _activation(self, k: int, due: int, kind: str, item: Any) -> Activation | None:
+        """The activation of event ``item``, or None for one that its controller would do nothing with (it is
+        known here, and so costs nothing: a copy of a state list or one overtaken by a newer one, and the deadline
+        of a step that is decided or over; :func:`agent.controller.activate` returns no part for them)."""
         start = max(due, self.free_at[k])
         node = self.nodes[k]
         if kind == "tick":
+            if self.answered[k] or item != self.step_of[k]:
+                return None
             return Activation(node, kind, start, step=item)
-        self.relay.delivered(self._note(item, due), due)
+        delivery, step = item if kind == "state" else (item, -1)
+        self.relay.delivered(self._note(delivery, due), due)
+        if kind == "state" and step <= self.step_of[k]:
+            return None
         deadline = None
         if kind == "state" and self.timed:
-            deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, item.sent_ns, due)
-        return Activation(node, kind, start, item.payload, deadline, delivery=item)
+            deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, delivery.sent_ns, due)
+        return Activation(node, kind, start, delivery.payload, deadline, delivery=delivery)
 
     def finish(self, act: Activation, parts: list[Part]) -> list[AgentMetrics]:
         """Charge the parts of ``act`` on its controller's compute node and send what they sent; the metrics of a
@@ -129,6 +138,7 @@ class Timeline:
         answered = []
         for part in parts:
             if part.begins_step is not None:
+                self.step_of[k] = part.begins_step
                 self.compute_ns[k] = self.solver_ns[k] = 0
                 self.answered[k] = False
                 if self.timed:
