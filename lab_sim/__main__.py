@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lab_sim: error: {exc}", file=sys.stderr)
         return 2
     write_json_atomic(spec.out_dir / "lab_summary.json", summary)
-    lab.say(f"done: {summary['steps']} steps, reached {summary['reached_formation']}")
+    lab.say(f"done: {summary['steps']} steps in {lab.stepping_s:.2f} s, reached {summary['reached_formation']}")
     return 0
 
 

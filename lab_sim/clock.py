@@ -42,12 +42,16 @@ def run(lab: Any) -> None:
         lab.pump(time.time_ns() + 50_000_000)
     if lab.stop_requested:
         return
-    if lab.modelled is not None:
-        lab.modelled.run()
-    elif lab.cfg.lab.clock == "simulated":
-        run_simulated(lab)
-    else:
-        run_realtime(lab)
+    t0 = time.monotonic()
+    try:
+        if lab.modelled is not None:
+            lab.modelled.run()
+        elif lab.cfg.lab.clock == "simulated":
+            run_simulated(lab)
+        else:
+            run_realtime(lab)
+    finally:
+        lab.stepping_s = time.monotonic() - t0
 
 
 def record_truth(lab: Any, now: int) -> None:

@@ -2,13 +2,15 @@
 
 With ``sim.timing`` modelled (:func:`common.config.fleet_modelled`: ``auto`` as soon as a link has a delay, jitter
 or loss) the lab runs the same :class:`~lab_sim.timeline.Timeline` as ``scdmpc sim``, and the agents' processes
-run its activations. One at a time, in simulated-time order: the lab sends the controller an
+run its activations. In simulated-time order, the lab sends the controller of each an
 :class:`~common.messages.ActivationEvent` on ``P/timeline/<node>/event``; the controller runs it
 (:func:`agent.controller.activate`), sends what it produced on its usual keys (protocol messages, commands,
 metrics) and then an :class:`~common.messages.ActivationPart` per part; once the last part and everything it counts
 have arrived, the time line charges the parts and sends their messages on. The messages' delays and losses, the
 computation times (modelled from the solver work) and the deadlines are all on the simulated clock, so the fleet
-makes the same decisions as ``scdmpc sim`` with the same settings, on any machine (tested), and wall time only
+makes the same decisions as ``scdmpc sim`` with the same settings, on any machine (tested). Activations that cannot
+affect each other (:meth:`~lab_sim.timeline.Timeline.concurrent`: of different controllers, each due before
+anything the others send can arrive) run at the same time, each in its agent's process. Wall time only
 bounds how long the lab waits for an answer (twice ``lab.step_timeout_s``; then the activation counts as one that
 did nothing).
 
@@ -81,44 +83,53 @@ class ModelledShell:
                 return
             substates: list[np.ndarray] = []
             for k in range(substeps):
-                if not self._drain(partial(tl.next, t0 + k * sub_ns)):  # what has arrived by the sub-step's start
+                if not self._drain(partial(tl.next, t0 + k * sub_ns), t0 + k * sub_ns):  # arrived by the sub-step
                     return
                 substates += core.advance_plant(1, k)
-            if not self._drain(partial(tl.next, t0 + core.dt_ns)):  # a command due at the period's end still counts
+            if not self._drain(partial(tl.next, t0 + core.dt_ns), t0 + core.dt_ns):  # due at the period's end: counts
                 return
             if finish_step(lab, substates, bool(core.missing(step)), step_compute_ms=tl.step_compute_ms.pop(step, 0.0),
                            log_ns=self.base_ns + t0 + core.dt_ns):
                 return
 
-    def _drain(self, next_activation: Callable[[], Activation | None]) -> bool:
-        """Run activations until there is none due; False on a stop."""
+    def _drain(self, next_activation: Callable[[], Activation | None], until_ns: int | None = None) -> bool:
+        """Run activations until there is none due (up to ``until_ns``: with those that may run at the same time,
+        :meth:`Timeline.concurrent`, one per controller); False on a stop."""
         while (act := next_activation()) is not None:
-            self.perform(act)
+            self.perform([act, *(self.timeline.concurrent(act, until_ns) if until_ns is not None else ())])
             if self.lab.stop_requested:
                 return False
         self._record()
         self.lab.housekeeping()
         return not self.lab.stop_requested
 
-    def perform(self, act: Activation) -> None:
-        """Have ``act``'s controller run it and hand its parts to the time line (a lost controller does nothing)."""
+    def perform(self, acts: list[Activation]) -> None:
+        """Have each activation's controller run it (all at once: each of another controller) and hand the parts to
+        the time line in order (a lost controller does nothing)."""
         lab, tl = self.lab, self.timeline
-        parts: list[Part] = []
-        if act.node in lab.core.expected():
-            self.seq += 1
-            ev = ActivationEvent(sender=LAB.wire, step=lab.core.step, seq=self.seq, kind=act.kind, start_ns=act.start_ns,
-                                 deadline_ns=-1 if act.deadline_ns is None else act.deadline_ns,
-                                 payload=np.frombuffer(act.payload, dtype=np.uint8))
-            payload, at = codec.encode(ev), self.base_ns + act.start_ns
-            lab.pub(lab.keys.event(act.node)).put(payload)
-            lab.recorder.write(lab.keys.event(act.node), payload, link="sim", src="lab", dst=act.node.path, publish_ns=at,
-                               log_ns=at)  # the controller's input (scdmpc rerun)
-            parts = self._answer(act.node, self.seq)
-        for m in tl.finish(act, parts):
-            at = self.base_ns + act.start_ns
-            lab.recorder.write(lab.keys.metrics(act.node), codec.encode(m), link="sim", src=act.node.path, dst="lab",
-                               publish_ns=at, log_ns=at)
+        sent: list[int | None] = []
+        for act in acts:
+            sent.append(self._send(act) if act.node in lab.core.expected() else None)
+        answers = [self._answer(act.node, seq) if seq is not None else [] for act, seq in zip(acts, sent)]
+        for act, parts in zip(acts, answers):
+            for m in tl.finish(act, parts):
+                at = self.base_ns + act.start_ns
+                lab.recorder.write(lab.keys.metrics(act.node), codec.encode(m), link="sim", src=act.node.path,
+                                   dst="lab", publish_ns=at, log_ns=at)
         self._record()
+
+    def _send(self, act: Activation) -> int:
+        """Send ``act`` to its controller (and record it: the controller's input, for scdmpc rerun); its number."""
+        lab = self.lab
+        self.seq += 1
+        ev = ActivationEvent(sender=LAB.wire, step=lab.core.step, seq=self.seq, kind=act.kind, start_ns=act.start_ns,
+                             deadline_ns=-1 if act.deadline_ns is None else act.deadline_ns,
+                             payload=np.frombuffer(act.payload, dtype=np.uint8))
+        payload, at = codec.encode(ev), self.base_ns + act.start_ns
+        lab.pub(lab.keys.event(act.node)).put(payload)
+        lab.recorder.write(lab.keys.event(act.node), payload, link="sim", src="lab", dst=act.node.path, publish_ns=at,
+                           log_ns=at)
+        return self.seq
 
     def _answer(self, node: Node, seq: int) -> list[Part]:
         """Wait for the parts of activation ``seq`` and what they count; none if ``node`` is lost or stays silent."""

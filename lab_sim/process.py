@@ -81,6 +81,7 @@ class LabProcess:
         self.parent_pid = os.getppid()
         self._pubs: dict[str, Any] = {}
         self.realtime_t0_ns: int | None = None  # wall time of simulated t = 0 (real time, once started)
+        self.stepping_s = 0.0  # wall seconds from the start signal to the run's end
 
     def say(self, text: str) -> None:
         print(f"[lab {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)

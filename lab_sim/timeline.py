@@ -87,6 +87,27 @@ class Timeline:
                 return act
         return None
 
+    def concurrent(self, first: Activation, until_ns: int) -> list[Activation]:
+        """The activations due at or before ``until_ns`` that may run at the same time as ``first`` (just handed out
+        by :meth:`next`) and make the same run as one after another: each of another controller, and due no later
+        than anything one before it can send arrives (every activation costs at least ``sim.compute_base_ms``), so
+        that handing them out one at a time would have given the same ones in the same order. Finish them in
+        that order."""
+        base = int(round(self.cfg.sim.compute_base_ms * 1e6))
+        horizon, busy, out = first.start_ns + base, {first.node}, []
+        while self.events and self.events[0][0] <= min(horizon, until_ns):
+            due, _, kind, k, item = self.events[0]
+            if kind != "command" and self.nodes[k] in busy:
+                break
+            heapq.heappop(self.events)
+            if kind == "command":
+                self._command(item, due, due)
+            elif (act := self._activation(k, due, kind, item)) is not None:
+                out.append(act)
+                busy.add(act.node)
+                horizon = min(horizon, act.start_ns + base)
+        return out
+
     def next_untimed(self) -> Activation | None:
         """Step 0 before the clock starts (``lab.untimed_first_step``, as in the real-time lab): the next activation
         until every controller has answered, its commands taken at time 0; then None, and the time line starts
