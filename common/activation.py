@@ -32,7 +32,8 @@ def answer_deadline_ns(period_ns: int, deadline_fraction: float, sent_ns: int, r
 class Activation:
     """What controller ``node`` handles at simulated time ``start_ns``: ``kind`` "state" (``payload``: the encoded
     state list; ``deadline_ns``: when its answer must leave, None without deadlines), "plan" (``payload``: a
-    neighbour's encoded message) or "tick" (the deadline of step ``step`` has come)."""
+    neighbour's encoded message) or "tick" (the deadline of step ``step`` has come); a state list's ``step`` is its
+    step."""
 
     node: Node
     kind: str

@@ -94,17 +94,20 @@ class Timeline:
         that handing them out one at a time would have given the same ones in the same order. Finish them in
         that order."""
         base = int(round(self.cfg.sim.compute_base_ms * 1e6))
-        horizon, busy, out = first.start_ns + base, {first.node}, []
+        horizon, busy, out = first.start_ns + base, {first.node: first}, []
         while self.events and self.events[0][0] <= min(horizon, until_ns):
             due, _, kind, k, item = self.events[0]
-            if kind != "command" and self.nodes[k] in busy:
-                break
+            taken = busy.get(self.nodes[k]) if kind != "command" else None
+            if taken is not None and not (kind == "state" and taken.kind == "state" and item[1] <= taken.step):
+                break  # the controller's next event: after what it is doing now
             heapq.heappop(self.events)
             if kind == "command":
                 self._command(item, due, due)
+            elif taken is not None:  # a copy of the state list the controller is beginning: it would do nothing with it
+                self.relay.delivered(self._note(item[0], due), due)
             elif (act := self._activation(k, due, kind, item)) is not None:
                 out.append(act)
-                busy.add(act.node)
+                busy[act.node] = act
                 horizon = min(horizon, act.start_ns + base)
         return out
 
@@ -150,7 +153,7 @@ class Timeline:
         deadline = None
         if kind == "state" and self.timed:
             deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, delivery.sent_ns, due)
-        return Activation(node, kind, start, delivery.payload, deadline, delivery=delivery)
+        return Activation(node, kind, start, delivery.payload, deadline, step, delivery)
 
     def finish(self, act: Activation, parts: list[Part]) -> list[AgentMetrics]:
         """Charge the parts of ``act`` on its controller's compute node and send what they sent; the metrics of a
