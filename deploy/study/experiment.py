@@ -242,12 +242,13 @@ class Runner:
         self.running: dict[str, tuple[Any, RunParams, float, Any]] = {}  # (Popen or HostedRun, run, start, log)
         self.failed: list[str] = []
         self.host: RunHost | None = None
+        self.building: Progress | None = None  # the host's build, while it goes on
 
     def say(self, text: str) -> None:
         if not self.quiet:
             print(text, file=sys.stderr, flush=True)
 
-    def _start(self, run: RunParams) -> None:
+    def _start(self, run: RunParams, forked: bool) -> None:
         run_dir = self.out / "runs" / run.run_id
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_dir / "params.json", asdict(run))
@@ -255,7 +256,7 @@ class Runner:
         # a stop (Ctrl-C, SIGTERM) that came while the child is started but not yet in self.running would leave it
         # behind (seen in CI): the stop waits until it is registered, then the cleanup finds it
         with interrupts_held():
-            if self.host is not None:
+            if forked and self.host is not None:
                 log.close()  # the forked run writes it itself
                 proc: Any = self.host.start(run.run_id, run_command(self.spec, run, run_dir)[3:], run_dir / "run.log")
                 log = None
@@ -266,18 +267,41 @@ class Runner:
             self.running[run.run_id] = (proc, run, time.monotonic(), log)
 
     def _start_host(self, todo: list[RunParams]) -> None:
-        """The run host, its SCDMPC solvers built for the largest fleet of ``todo``; on failure every run is spawned."""
+        """The run host, to build the SCDMPC solvers for the largest fleet of ``todo`` (see :meth:`_next_run`)."""
         vehicles = max((r.vehicles for r in todo if r.controller == "scdmpc"), default=0)
         self.host = RunHost(self.out / "runs", vehicles, self.spec.config, list(self.spec.overrides), self.env,
                             PROJECT_ROOT, self.out / "runhost.log")
-        progress = Progress(f"building the SCDMPC solvers of {vehicles} vehicles once for every run", not self.quiet,
-                            unit="solver")
-        ready = self.host.wait_ready(progress)
-        progress.close()
-        if not ready:
+        self.building = Progress(f"building the SCDMPC solvers of {vehicles} vehicles once for every run",
+                                 not self.quiet, unit="solver")
+
+    def _watch_host(self) -> None:
+        """The host's build progress; a host that failed to start: every run is its own process from now on."""
+        host = self.host
+        if host is None or self.building is None:
+            return
+        if host.built[1]:
+            self.building(*host.built)
+        if host.ready or host.dead:
+            self.building.close()
+            self.building = None
+        if not host.ready and host.dead:
             self.say(f"the run host failed (see {self.out / 'runhost.log'}): every run is its own process")
-            self.host.close()
+            host.close()
             self.host = None
+
+    def _next_run(self, pending: list[RunParams]) -> tuple[RunParams, bool] | None:
+        """The run to start now (taken from ``pending``) and whether it is forked from the host, or None (not now).
+        While the host builds (on one core), runs that need no SCDMPC solvers start as their own processes on
+        the other cores."""
+        host = self.host
+        if host is not None and not host.ready:
+            i = next((k for k, r in enumerate(pending) if r.controller != "scdmpc"), None)
+            if i is None or len(self.running) >= self.jobs - 1:
+                return None
+            return pending.pop(i), False
+        if not pending or len(self.running) >= self.jobs:
+            return None
+        return pending.pop(0), host is not None
 
     def _reap(self, done: int, total: int, t_start: float) -> int:
         for run_id, (proc, _run, t0, log) in list(self.running.items()):
@@ -315,8 +339,9 @@ class Runner:
             if self.fork and pending:
                 self._start_host(pending)
             while pending or self.running:
-                while pending and len(self.running) < self.jobs:
-                    self._start(pending.pop(0))
+                self._watch_host()
+                while (nxt := self._next_run(pending)) is not None:
+                    self._start(*nxt)
                 time.sleep(0.2)
                 done = self._reap(done, total, t_start)
         finally:
