@@ -164,6 +164,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         net = summary["network"]
         print(f"  processes                {len(summary['processes'])} "
               f"({', '.join(sorted({p['role'] for p in summary['processes']}))}), failures: {len(summary['process_failures'])}")
+        print(f"  timing                   {summary.get('timing')}")
         print(f"  messages relayed         {net['messages_relayed']}, dropped {sum(net['messages_dropped'].values())}")
         for kind in ("eth", "wifi"):
             d = net[f"{kind}_delay_ms"]
