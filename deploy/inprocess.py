@@ -33,6 +33,7 @@ import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -40,6 +41,7 @@ from agent.controller import Controller, StepResult, activate, advances_on
 from agent.factory import make_controller
 from agent.protocol import SolverBank
 from common import codec
+from common.activation import Activation
 from common.config import Config, timing_of
 from common.errors import ProtocolError
 from common.messages import PlanMessage, VehicleStates
@@ -130,18 +132,15 @@ class TimedBus:
     def messages(self) -> int:
         return self.timeline.messages
 
-    def start_step(self, states_msg: VehicleStates, timed: bool = True) -> None:
-        self.timeline.start_step(states_msg, timed)
+    def drain(self, next_activation: Callable[[], Activation | None], _until_ns: int | None = None) -> bool:
+        """Run every activation ``next_activation`` hands out on its controller (a :data:`lab_sim.timeline.Drain`)."""
+        while (act := next_activation()) is not None:
+            self.timeline.finish(act, activate(self.by_node[act.node], act))
+        return True
 
     def run_until(self, t_ns: int) -> None:
         """Handle every event due at or before ``t_ns``, in time order."""
-        while (act := self.timeline.next(t_ns)) is not None:
-            self.timeline.finish(act, activate(self.by_node[act.node], act))
-
-    def untimed_first_step(self) -> None:
-        """Step 0 before the clock starts (:meth:`Timeline.next_untimed`)."""
-        while (act := self.timeline.next_untimed()) is not None:
-            self.timeline.finish(act, activate(self.by_node[act.node], act))
+        self.drain(partial(self.timeline.next, t_ns))
 
 
 def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dict[int, list[float]] | None = None,
@@ -213,19 +212,8 @@ def _ideal_step(bus: InProcessBus, core: LabCore, step: int,
 
 def _modelled_step(bus: TimedBus, core: LabCore, step: int,
                    inspect: Callable[[int, list[Controller]], None] | None) -> FinishedStep:
-    """One period on the simulated time line: events and the plant's sub-steps interleaved."""
-    states_msg = core.begin_step(step)
-    untimed = step == 0 and core.cfg.lab.untimed_first_step
-    bus.start_step(states_msg, timed=not untimed)
-    if untimed:
-        bus.untimed_first_step()
-    t0, substeps = states_msg.sim_time_ns, core.cfg.sim.plant_substeps
-    sub_ns = core.dt_ns // substeps
-    substates: list[np.ndarray] = []
-    for k in range(substeps):
-        bus.run_until(t0 + k * sub_ns)  # what has arrived by the sub-step's start
-        substates += core.advance_plant(1, k)
-    bus.run_until(t0 + core.dt_ns)  # a command due at the period's end still counts for it
+    """One period on the simulated time line (:meth:`Timeline.period`, as the lab's)."""
+    substates = bus.timeline.period(core.begin_step(step), bus.drain) or []
     if inspect:
         inspect(step, bus.controllers)
     return core.finish_step(substates, deadline_missed=bool(core.missing(step)),

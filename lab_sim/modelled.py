@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -71,22 +70,12 @@ class ModelledShell:
 
         lab, core, tl = self.lab, self.lab.core, self.timeline
         self.base_ns = time.time_ns()
-        substeps = lab.cfg.sim.plant_substeps
-        sub_ns = core.dt_ns // substeps
         for step in range(core.n_steps):
             states_msg = core.begin_step(step)
             t0 = states_msg.sim_time_ns
             record_truth(lab, self.base_ns + t0)
-            untimed = step == 0 and lab.cfg.lab.untimed_first_step
-            tl.start_step(states_msg, timed=not untimed)
-            if untimed and not self._drain(tl.next_untimed):
-                return
-            substates: list[np.ndarray] = []
-            for k in range(substeps):
-                if not self._drain(partial(tl.next, t0 + k * sub_ns), t0 + k * sub_ns):  # arrived by the sub-step
-                    return
-                substates += core.advance_plant(1, k)
-            if not self._drain(partial(tl.next, t0 + core.dt_ns), t0 + core.dt_ns):  # due at the period's end: counts
+            substates = tl.period(states_msg, self._drain)
+            if substates is None:
                 return
             if finish_step(lab, substates, bool(core.missing(step)), step_compute_ms=tl.step_compute_ms.pop(step, 0.0),
                            log_ns=self.base_ns + t0 + core.dt_ns):

@@ -18,8 +18,12 @@ from __future__ import annotations
 
 import heapq
 import itertools
+from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from typing import Any
+
+import numpy as np
 
 from common import codec
 from common.activation import Activation, Part, answer_deadline_ns
@@ -28,6 +32,8 @@ from common.messages import AgentMetrics, VehicleStates
 from common.nodes import Node
 from lab_sim.core import Delivery, Dropped, LabCore, Relay
 from lab_sim.network import NetworkModel
+
+Drain = Callable[[Callable[[], Activation | None], int | None], bool]  # see Timeline.period
 
 
 class Timeline:
@@ -130,6 +136,28 @@ class Timeline:
         heapq.heapify(self.events)
         self.free_at = [max(f - t, 0) for f in self.free_at]
         return None
+
+    def period(self, states_msg: VehicleStates, drain: Drain) -> list[np.ndarray] | None:
+        """One period on the simulated time line, the state list ``states_msg`` (begun in the core) first: the
+        events and the plant's sub-steps interleaved; the plant's states at its sub-steps, or None if ``drain``
+        said stop. ``drain(next_activation, until_ns)`` runs the activations that ``next_activation`` hands out
+        until it hands out none (``until_ns``: the time they are due by, None for the untimed step 0), and says
+        whether to go on: both drivers, the in-process bus and the lab, run the same period."""
+        core = self.core
+        untimed = states_msg.step == 0 and self.cfg.lab.untimed_first_step
+        self.start_step(states_msg, timed=not untimed)
+        if untimed and not drain(self.next_untimed, None):
+            return None
+        t0, substeps = states_msg.sim_time_ns, self.cfg.sim.plant_substeps
+        sub_ns = core.dt_ns // substeps
+        substates: list[np.ndarray] = []
+        for k in range(substeps):
+            if not drain(partial(self.next, t0 + k * sub_ns), t0 + k * sub_ns):  # what has arrived by the sub-step
+                return None
+            substates += core.advance_plant(1, k)
+        if not drain(partial(self.next, t0 + core.dt_ns), t0 + core.dt_ns):  # due at the period's end: it counts
+            return None
+        return substates
 
     def _command(self, d: Delivery, due: int, at_ns: int) -> None:
         """A command reaches its vehicle at ``due`` on the link; the plant takes it as of ``at_ns``."""
