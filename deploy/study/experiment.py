@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from common.errors import ConfigError
+from common.errors import ConfigError, ScdmpcError
 from common.families import GENERATORS, family_scenario
 from common.files import write_atomic, write_json_atomic
 from deploy.args import int_list, interrupts_held, positive_int, seconds
@@ -256,9 +256,16 @@ class Runner:
         # a stop (Ctrl-C, SIGTERM) that came while the child is started but not yet in self.running would leave it
         # behind (seen in CI): the stop waits until it is registered, then the cleanup finds it
         with interrupts_held():
+            proc: Any = None
             if forked and self.host is not None:
+                try:
+                    proc = self.host.start(run.run_id, run_command(self.spec, run, run_dir)[3:], run_dir / "run.log")
+                except ScdmpcError:
+                    self.say(f"the run host is gone (see {self.out / 'runhost.log'}): every run is its own process")
+                    self.host.close()
+                    self.host = None
+            if proc is not None:
                 log.close()  # the forked run writes it itself
-                proc: Any = self.host.start(run.run_id, run_command(self.spec, run, run_dir)[3:], run_dir / "run.log")
                 log = None
             else:
                 proc = subprocess.Popen(run_command(self.spec, run, run_dir), stdout=log, stderr=subprocess.STDOUT,

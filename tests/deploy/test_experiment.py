@@ -111,6 +111,36 @@ def test_runs_forked_from_the_run_host_give_the_summaries_of_spawned_runs(tmp_pa
     assert not (tmp_path / "spawn" / "runhost.log").exists()
 
 
+def test_a_sweep_whose_run_host_dies_spawns_the_rest_of_its_runs(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "experiment", "--controllers", "scdmpc", "--vehicles", "3",
+                             "--seeds", "1-4", "--duration", "4", "--jobs", "1", "--no-figures", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not list(out.glob("runs/*/summary.json")) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)  # a forked run has finished
+        hosts = [pid for pid in _children_of_sweep(out) if b"deploy.study.runhost" in open(f"/proc/{pid}/cmdline", "rb").read()]
+        assert hosts, "no run host"
+        os.kill(min(hosts), signal.SIGKILL)  # the host (its forked runs have larger pids)
+        proc.wait(timeout=120)
+        assert "the run host" in proc.stderr.read()  # type: ignore[union-attr]
+        finished = list(out.glob("runs/*/summary.json"))
+        assert len(finished) >= 3  # at most the run under way when the host died is lost (tried again next time)
+        assert _children_of_sweep(out) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in _children_of_sweep(out):
+            os.kill(pid, signal.SIGKILL)
+
+
 def _children_of_sweep(out) -> list[int]:
     """Pids of the processes whose command line names the sweep's run directories (its runs)."""
     pids = []
@@ -141,8 +171,9 @@ def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while not list(out.glob("runs/*/run.log")) and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.1)  # a run has started
+        while not (list(out.glob("runs/*/run.log")) and _children_of_sweep(out)) and time.monotonic() < deadline \
+                and proc.poll() is None:
+            time.sleep(0.1)  # a run has started (its log is opened just before its process)
         children = _children_of_sweep(out)
         assert children, "the sweep started no run"
         proc.send_signal(signal.SIGTERM)
