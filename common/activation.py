@@ -41,7 +41,6 @@ class Activation:
     payload: bytes = b""
     deadline_ns: int | None = None
     step: int = -1
-    delivery: Any = None  # the lab's Delivery it hands over (a state list or a message; for the lab's log)
 
 
 @dataclass

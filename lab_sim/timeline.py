@@ -181,7 +181,7 @@ class Timeline:
         deadline = None
         if kind == "state" and self.timed:
             deadline = answer_deadline_ns(self.core.dt_ns, self.cfg.controller.deadline_fraction, delivery.sent_ns, due)
-        return Activation(node, kind, start, delivery.payload, deadline, step, delivery)
+        return Activation(node, kind, start, delivery.payload, deadline, step)
 
     def finish(self, act: Activation, parts: list[Part]) -> list[AgentMetrics]:
         """Charge the parts of ``act`` on its controller's compute node and send what they sent; the metrics of a

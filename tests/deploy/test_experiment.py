@@ -134,11 +134,18 @@ def test_a_sweep_whose_run_host_dies_spawns_the_rest_of_its_runs(tmp_path):
         assert len(finished) >= 3  # at most the run under way when the host died is lost (tried again next time)
         assert _children_of_sweep(out) == []
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in _children_of_sweep(out):
-            os.kill(pid, signal.SIGKILL)
+        _kill_sweep(proc, out)
+
+
+def _kill_sweep(proc, out) -> None:
+    """Whatever a test's sweep left running: the experiment and every process of its runs."""
+    import signal
+
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    for pid in _children_of_sweep(out):
+        os.kill(pid, signal.SIGKILL)
 
 
 def _children_of_sweep(out) -> list[int]:
@@ -182,8 +189,4 @@ def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path
         assert _children_of_sweep(out) == []
         assert (out / "results.csv").is_file() and (out / "table.md").is_file()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in _children_of_sweep(out):
-            os.kill(pid, signal.SIGKILL)
+        _kill_sweep(proc, out)
