@@ -281,6 +281,7 @@ class CommitStep:
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
     turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
     moving: bool | None = None  # taking turns: whether I re-plan in this step (None: not taking turns)
+    redundant: bool = False  # every member of my cluster solves its OCP alike (a broken group): nobody waits for a leader
     solver_time_ns: int = 0
     solver_failures: int = 0
     solves: int = 0
@@ -378,7 +379,7 @@ class CommittedAgent(SingleVehicleAgent):
             out = self._decide(s.committed[self.id], "at goal", held=False, depth=0)
         elif s.moving is False:
             out = self._decide(s.committed[self.id], "turn", held=False, depth=0)
-        elif s.leader == self.id:
+        elif s.leader == self.id or s.redundant:
             out = self._lead()
         else:
             msg = s.plans_msg
@@ -454,7 +455,7 @@ class CommittedAgent(SingleVehicleAgent):
             return s.missing
         if self.id not in s.committed or s.void or self.id in s.parked:
             return ()
-        if s.leader != self.id:
+        if s.leader != self.id and not s.redundant:
             return () if s.plans_msg is not None else (s.leader,)
         return tuple(q for q in s.higher if q not in s.inbox)
 
@@ -517,6 +518,7 @@ class CommittedAgent(SingleVehicleAgent):
                 group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
                 s.moving = self.id in group
                 s.cluster = group if s.moving else (self.id,)
+                s.redundant = len(s.cluster) > 1 and self._hear_alike(s.cluster)
             else:
                 colour = greedy_colouring(s.conflicts, component)
                 s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
@@ -541,6 +543,17 @@ class CommittedAgent(SingleVehicleAgent):
         for x, y in broken:
             adj[x], adj[y] = (*adj.get(x, ()), y), (*adj.get(y, ()), x)
         return tuple(sorted(_grow({first}, [first], adj, set(adj), self.cfg.controller.committed_cluster_max)))
+
+    def _hear_alike(self, group: tuple[int, ...]) -> bool:
+        """Every member of ``group`` hears the same vehicles (its hearing set and itself), from the state list: then each
+        knows the same committed plans around the group (the vehicles that can conflict with a member are within its
+        hearing radius) and sets up the same OCP, and a broken group is solved by every member alike, with no message
+        within the step (``controller.committed_broken_redundant``). Every agent derives the same."""
+        if not self.cfg.controller.committed_broken_redundant:
+            return False
+        xy = self.s.states[:, :2]
+        hears = [frozenset(np.flatnonzero(np.hypot(*(xy - xy[j]).T) < self.hearing_m).tolist()) for j in group]
+        return all(h == hears[0] for h in hears)
 
     def _broken(self, component: list[int]) -> list[tuple[int, int]]:
         """The pairs of vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
@@ -652,7 +665,7 @@ class CommittedAgent(SingleVehicleAgent):
         if held:
             plans = mine
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
-        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 else []
+        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.redundant else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
 

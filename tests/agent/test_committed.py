@@ -709,3 +709,53 @@ def test_vehicles_whose_committed_plans_meet_after_the_window_are_found_and_re_p
     # apart, nobody is broken
     agent.s.committed = {0: p0, 1: plan(p0[8, 0], p0[8, 1] - 0.5 - 0.5 * t[8], 0.0, 0.5), 2: committed[2]}
     assert agent._broken([0, 1, 2]) == []
+
+
+def test_a_broken_group_is_solved_alike_by_every_member_with_no_message_within_the_step():
+    """Ethernet 100 ms (jitter 20), 5 % loss, 8 vehicles: a leader's plans come after its members' deadline, so
+    vehicles end up on plans that part only over the robust window (broken pairs). Every member of a broken group
+    solves the group's OCP itself: the plans its members apply in that step keep d_safe pairwise over the whole
+    horizon (each member applied its part of one solution), no cluster message is sent for it, and nobody
+    collides. (With the leader's plans sent instead, they came late again, and the violation crept one sample
+    closer every step until the vehicles collided: results.md §23.)"""
+    cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=100", "network.eth.jitter_ms=20",
+                            "network.eth.loss=0.05", "network.wifi.loss=0.05"])
+    d_safe = cfg.controller.safety_distance_m
+    groups = []
+
+    def check(step, controllers):
+        applied = {}
+        for c in controllers:
+            if c.s is not None and c.s.redundant and c.result.metrics.status == "ok":
+                assert c.s.plans_msg is None  # no leader's plans came (none were sent)
+                applied.setdefault(c.s.cluster, {})[c.id] = c.result.plans[c.id]
+        for group, plans in applied.items():
+            groups.append((step, group, sorted(plans)))
+            ids = sorted(plans)
+            for i, a in enumerate(ids):
+                for b in ids[i + 1:]:
+                    d = min_distance_between_samples(plans[a][1:, :2], plans[b][1:, :2])
+                    assert d >= d_safe - 5e-3, (step, group, a, b, d)
+
+    out = simulate(formation(8, 1, cfg), cfg, "scdmpc", inspect=check)
+    assert any(len(ids) > 1 for _, _, ids in groups), groups  # not vacuous: groups were solved alike
+    assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= d_safe - 0.01
+
+
+def test_a_broken_group_whose_members_hear_different_vehicles_is_led_as_before():
+    """Solved alike only if every member hears the same vehicles (else their OCPs could differ); decided from the state
+    list, the same in every agent."""
+    sc = family_scenario("crossing", 3, 1, CFG)
+    agent = CommittedAgent(0, sc.paths(CFG), CFG, None)
+    from agent.committed import CommitStep
+    r = agent.hearing_m
+    states = np.zeros((3, 5))
+    states[:, 0] = [0.0, 0.5, 0.5 + r - 0.1]  # 2 hears 1 but not 0
+    agent.s = CommitStep(step=2, sim_time_ns=0, deadline_ns=None, states=states, controlled=np.ones(3, bool),
+                         in_range=(1,), recipients=(1,))
+    assert not agent._hear_alike((0, 1))
+    states[2, 0] = 0.6 + r  # 2 is beyond both
+    assert agent._hear_alike((0, 1))
+    off = CommittedAgent(0, sc.paths(CFG), build_config({}, ["controller.committed_broken_redundant=false"]), None)
+    off.s = agent.s
+    assert not off._hear_alike((0, 1))
