@@ -25,8 +25,10 @@ safety distance pairwise (at the samples and between them). A step keeps it, for
    id first); with ``controller.committed_wait_depth`` D > 0 it is the cluster's colour in the graph of
    conflicting clusters, no chain of clusters that wait for each other is longer than D, and a cluster
    whose colour's turn it is not keeps its committed plans for the step (status ``turn``). Its plans are
-   synchronized by construction: one
-   agent computed them and sends them to the members (``PHASE_CLUSTER``), so every copy is exact.
+   synchronized by construction: every member of a cluster of up to ``controller.committed_alike_max`` vehicles
+   whose members hold the same data (:meth:`CommittedAgent._alike`) solves the same OCP and gets the same solution;
+   otherwise one agent, the leader, computes them and sends them to the members (``PHASE_CLUSTER``). Either way
+   every copy is exact.
 3. The feasibility check (:meth:`CommittedAgent._verify`): each member's plan is the rollout of its
    inputs, ends at rest, keeps within its tube and keeps the safety distance (or, to a vehicle already
    closer, does not come closer) to every other member's plan and to every plan outside, at the
@@ -269,6 +271,7 @@ class CommitStep:
     controlled: np.ndarray  # (N,) bool: an agent controls the vehicle
     in_range: tuple[int, ...]  # vehicles within the hearing radius (whose commits I listen to)
     recipients: tuple[int, ...]  # vehicles within the sending radius (who get my commit)
+    refs_digest: int = 0  # my references' digest after this step's state list (sent in my commit)
     command_steps: dict[int, int] = field(default_factory=dict)  # vehicle -> step of the command it follows (lab)
     committed: dict[int, np.ndarray] = field(default_factory=dict)  # vehicle -> committed plan (me, known ones in range)
     missing: tuple[int, ...] = ()  # vehicles in range whose previous commit has not arrived (yet)
@@ -281,7 +284,8 @@ class CommitStep:
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
     turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
     moving: bool | None = None  # taking turns: whether I re-plan in this step (None: not taking turns)
-    redundant: bool = False  # every member of my cluster solves its OCP alike (a broken group): nobody waits for a leader
+    redundant: bool = False  # every member of my cluster solves its OCP alike: nobody waits for a leader's plans
+    group_plans: np.ndarray | None = None  # the plans (M, T+1, 5) my cluster's OCP gave me (leader, or solved alike)
     solver_time_ns: int = 0
     solver_failures: int = 0
     solves: int = 0
@@ -306,7 +310,8 @@ class CommittedAgent(SingleVehicleAgent):
         # vehicle -> {step: the plan it applied}, me included; a commit of the next step can come before
         # this step's state list (its sender got the state list first), so plans are kept by step
         self._plans: dict[int, dict[int, np.ndarray]] = {}
-        self._turns: dict[int, dict[int, int]] = {}  # vehicle -> {step: the turns_until its commit reported}
+        # vehicle -> {step: (the turns_until, the refs_digest) its commit reported}
+        self._turns: dict[int, dict[int, tuple[int, int]]] = {}
         self._early: dict[int, list[PlanMessage]] = {}
         self._resent: set[tuple[int, int]] = set()  # (requester, step) of the commits of mine sent again
 
@@ -324,7 +329,7 @@ class CommittedAgent(SingleVehicleAgent):
         in_range, recipients = self._within(states, self.hearing_m, self.sending_m)
         self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,
                             states=states, controlled=states_msg.controlled_mask(), in_range=in_range,
-                            recipients=recipients,
+                            recipients=recipients, refs_digest=self.refs.digest(),
                             command_steps=self._command_steps(states_msg))
         self._classify()
         for msg in self._early.pop(self.s.step, []):
@@ -354,7 +359,7 @@ class CommittedAgent(SingleVehicleAgent):
             return []
         if len(msg.plans) != 1:
             return []
-        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float), msg.turns_until)
+        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float), msg.turns_until, msg.refs_digest)
         if s is None:
             return []
         if msg.step == s.step and msg.phase == PHASE_COMMIT:
@@ -414,12 +419,12 @@ class CommittedAgent(SingleVehicleAgent):
                 out[q] = min(c, states_msg.step - 1)
         return out
 
-    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray, turns_until: int) -> None:
-        """Keep a vehicle's plan of a step (and the turns_until its commit reported); plans older than one
+    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray, turns_until: int, refs_digest: int) -> None:
+        """Keep a vehicle's plan of a step (and the turns_until and refs_digest its commit reported); plans older than one
         horizon are dropped (the plan of a command still followed can be that old, if the later ones did
         not reach the vehicle)."""
         plans, turns = self._plans.setdefault(vehicle, {}), self._turns.setdefault(vehicle, {})
-        plans[step], turns[step] = plan, turns_until
+        plans[step], turns[step] = plan, (turns_until, refs_digest)
         for old in [k for k in plans if k < step - self.n_p]:
             del plans[old]
             turns.pop(old, None)
@@ -446,7 +451,8 @@ class CommittedAgent(SingleVehicleAgent):
         self._resent = {a for a in self._resent if a[1] > msg.step - self.n_p} | {asked}
         answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
-                             plans=plan[None].copy(), final=True, turns_until=self._turns[self.id][msg.step])
+                             plans=plan[None].copy(), final=True, turns_until=self._turns[self.id][msg.step][0],
+                             refs_digest=self._turns[self.id][msg.step][1])
         return [answer] * self.cfg.controller.committed_resend_copies
 
     def _waiting_for(self) -> tuple[int, ...]:
@@ -502,13 +508,13 @@ class CommittedAgent(SingleVehicleAgent):
         # against everyone's committed plans; nobody waits for anybody
         component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
             if self.id in planners else []
-        s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, -1) for q in component), default=-1)
+        s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, (-1, 0))[0] for q in component), default=-1)
         if any(self._not_taken(q) for q in component):
             # a vehicle is not on the plan it committed (its command came late or was lost): its cluster did
             # not agree, whatever the messages said; the state list shows it to everyone alike
             s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
         if s.turns_until >= s.step and len(component) > 1:
-            s.cluster, s.higher = (self.id,), ()
+            s.cluster, s.higher, s.redundant = (self.id,), (), False
             broken = self._broken(component)
             if broken and s.step % 2 == 0:
                 # vehicles whose committed plans break d_safe later in the horizon (one on its new plan, the other's
@@ -518,7 +524,8 @@ class CommittedAgent(SingleVehicleAgent):
                 group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
                 s.moving = self.id in group
                 s.cluster = group if s.moving else (self.id,)
-                s.redundant = len(s.cluster) > 1 and self._hear_alike(s.cluster)
+                s.redundant = len(s.cluster) > 1 and self.cfg.controller.committed_broken_redundant \
+                    and self._alike(s.cluster)
             else:
                 colour = greedy_colouring(s.conflicts, component)
                 s.moving = colour[self.id] == s.step % (max(colour.values()) + 1)
@@ -534,6 +541,7 @@ class CommittedAgent(SingleVehicleAgent):
         if mine is None:  # not my cluster's turn: it keeps its committed plans
             s.cluster, s.higher, s.moving = (self.id,), (), False
             return
+        s.redundant = 1 < len(s.cluster) <= self.cfg.controller.committed_alike_max and self._alike(s.cluster)
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ()) if q not in s.cluster
                                  and q in leader_of and rank[leader_of[q]] is not None and rank[leader_of[q]] < mine}))
 
@@ -544,16 +552,23 @@ class CommittedAgent(SingleVehicleAgent):
             adj[x], adj[y] = (*adj.get(x, ()), y), (*adj.get(y, ()), x)
         return tuple(sorted(_grow({first}, [first], adj, set(adj), self.cfg.controller.committed_cluster_max)))
 
-    def _hear_alike(self, group: tuple[int, ...]) -> bool:
-        """Every member of ``group`` hears the same vehicles (its hearing set and itself), from the state list: then each
+    def _alike(self, group: tuple[int, ...]) -> bool:
+        """Every member of ``group`` hears the same vehicles (its hearing set and itself), from the state list, and had the
+        same references at the previous step (the digests in the commits of the commands the members follow): then each
         knows the same committed plans around the group (the vehicles that can conflict with a member are within its
-        hearing radius) and sets up the same OCP, and a broken group is solved by every member alike, with no message
-        within the step (``controller.committed_broken_redundant``). Every agent derives the same."""
-        if not self.cfg.controller.committed_broken_redundant:
-            return False
-        xy = self.s.states[:, :2]
+        hearing radius), derives the same references from this state list, and sets up the same OCP, and the group is
+        solved by every member alike, with no message within the step (``controller.committed_broken_redundant``,
+        ``controller.committed_alike_max``). Every agent derives the same."""
+        s = self.s
+        xy = s.states[:, :2]
         hears = [frozenset(np.flatnonzero(np.hypot(*(xy - xy[j]).T) < self.hearing_m).tolist()) for j in group]
-        return all(h == hears[0] for h in hears)
+        if not all(h == hears[0] for h in hears):
+            return False
+        # the same references: every member follows its command of the previous step, and the commit of it (which all
+        # members hold, else they wait for it) reports the same digest of its references then
+        digests = {self._turns.get(j, {}).get(s.step - 1, (-1, 0))[1] if s.command_step(j) == s.step - 1 else 0
+                   for j in group}
+        return len(digests) == 1 and 0 not in digests
 
     def _broken(self, component: list[int]) -> list[tuple[int, int]]:
         """The pairs of vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
@@ -664,6 +679,7 @@ class CommittedAgent(SingleVehicleAgent):
         held = not self._verify(members, mine, plans, others)
         if held:
             plans = mine
+        s.group_plans = plans
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
         out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.redundant else []
         own = plans[members.index(self.id)]
@@ -805,7 +821,7 @@ class CommittedAgent(SingleVehicleAgent):
             # may follow plans made with mine); my component takes turns for a while, which needs no
             # agreement within a step
             turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
-        self._keep_plan(self.id, s.step, plan, turns)
+        self._keep_plan(self.id, s.step, plan, turns, s.refs_digest)
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
                                sync_rounds=depth + 1, outer_iterations=max(s.solves, 1),
@@ -814,7 +830,8 @@ class CommittedAgent(SingleVehicleAgent):
         self.result = StepResult(commands=(command,), metrics=metrics, plans={self.id: plan}, copies={self.id: plan})
         ids = np.array(sorted((self.id, *s.recipients)), dtype=np.int64)
         commit = PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
-                             plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns)
+                             plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns,
+                             refs_digest=s.refs_digest)
         return [commit] * self.cfg.controller.committed_copies
 
     def _stamp_time(self) -> None:

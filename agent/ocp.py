@@ -40,9 +40,10 @@ Build once per (M, pairs, K) and reuse: :meth:`solve` only sets parameters and t
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
@@ -57,6 +58,7 @@ FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked
 # of the in-process simulation, sim.compute_per_work_us): measured here on closed-loop problems (formation
 # 4-12, crossing and swap 8, both controllers), ipopt 5.2 us and fatrop 1.8 us per variable and iteration,
 # median relative error of the proportional fit 14 % (ipopt) and 4 % (fatrop)
+RECENT_SOLVES = 8  # MultiVehicleOcp._run: results kept to be given again (the members of a cluster solved alike)
 SOLVER_WORK_WEIGHT = {"ipopt": 1.0, "fatrop": 0.35}
 
 
@@ -167,6 +169,8 @@ class MultiVehicleOcp:
         self._index_maps()
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
         self._call: BufferedSolver | None = None  # the solver on numpy memory, made at the first solve
+        self._recent: dict[bytes, OcpResult] = {}  # the last RECENT_SOLVES results by their problem's digest (_run)
+        self.replayed_ns = 0  # the solve time of the results given again (_run)
 
     # -- construction -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -469,6 +473,19 @@ class MultiVehicleOcp:
         x0[self._u_index] = np.transpose(warm_states[:, 1:, SPEED:STEER + 1], (1, 0, 2))
         lbw, ubw = self._bounds(z0, hard, stop_at_end, first_inputs)
         x0 = np.minimum(np.maximum(x0, lbw), ubw)  # np.clip's call costs ten times as much
+        return self._run(z0, x0, p, lbw, ubw)
+
+    def _run(self, z0: np.ndarray, x0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> OcpResult:
+        """Solve the NLP given by (x0, p, lbw, ubw), or give the result of the same NLP solved just before: a solver
+        is deterministic, so every agent that sets up the same problem gets the same result, and agents that share
+        this object (in one process) need not solve it again (``replayed_ns``: the solve time such repeats stand
+        for; :meth:`agent.protocol.SolverBank.work_clock_ns` charges it)."""
+        key = hashlib.blake2b(b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in (x0, p, lbw, ubw)),
+                              digest_size=16).digest()
+        kept = self._recent.get(key)
+        if kept is not None:
+            self.replayed_ns += int(kept.solve_time_s * 1e9)
+            return replace(kept, states=kept.states.copy())
         if self._call is None:
             self._call = BufferedSolver(self._solver, self.n_w, self._lbg, self._ubg)
         t0 = time.perf_counter()
@@ -479,7 +496,11 @@ class MultiVehicleOcp:
         stats = self._call.stats()
         states = np.transpose(xs[self._z_index], (1, 0, 2)).copy()
         states[:, 0, :] = z0
-        return OcpResult(states=states, success=bool(stats.get("success", False)),
-                         status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
-                         solve_time_s=dt, cost=cost,
-                         work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])
+        result = OcpResult(states=states, success=bool(stats.get("success", False)),
+                           status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
+                           solve_time_s=dt, cost=cost,
+                           work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])
+        self._recent[key] = replace(result, states=states.copy())
+        while len(self._recent) > RECENT_SOLVES:
+            del self._recent[next(iter(self._recent))]
+        return result

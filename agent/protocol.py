@@ -106,10 +106,12 @@ class SolverBank:
         return cfg.controller == self.cfg.controller and cfg.vehicle == self.cfg.vehicle
 
     def work_clock_ns(self) -> int:
-        """``time.perf_counter_ns()`` less the time spent building solvers: what an agent's computation is timed
-        with, so that a step that builds a solver on first use (the in-process simulation's bank is built lazily)
-        is not charged for the build."""
-        return time.perf_counter_ns() - self.build_ns
+        """``time.perf_counter_ns()`` less the time spent building solvers, plus the solve time of the results its
+        solvers gave again (:meth:`MultiVehicleOcp._run`): what an agent's computation is timed with, so that a step
+        that builds a solver on first use (the in-process simulation's bank is built lazily) is not charged for the
+        build, and an agent that gets the result another agent of the process solved (a cluster solved alike by its
+        members) is charged for the solve it stands for."""
+        return time.perf_counter_ns() - self.build_ns + sum(o.replayed_ns for o in self._ocps.values())
 
     def descriptor(self, m: int, slots: int, tube: bool) -> str:
         """The cheap name of problem (m, slots, tube) in the solver cache (:func:`agent.solvers.problem_descriptor`)."""

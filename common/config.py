@@ -103,8 +103,12 @@ class ControllerConfig:
                                     lo=0, hi=100_000)
     committed_broken_redundant: bool = _f(True, "-", "committed: taking turns, a broken group (vehicles whose plans in force "
                                           "part only over the robust window) is solved by every member alike, with no message "
-                                          "within the step, where the members hear the same vehicles; false: its leader solves "
-                                          "it and sends the plans")
+                                          "within the step, where the members hear the same vehicles and had the same references; "
+                                          "false: its leader solves it and sends the plans")
+    committed_alike_max: int = _f(12, "vehicles", "committed: a cluster of 2 up to this many vehicles is solved by every "
+                                  "member alike (no leader's plans to wait for: one round less, at the cost of every member "
+                                  "solving it), where its members hear the same vehicles and had the same references; a larger "
+                                  "one, or 0: its leader solves it and sends the plans", lo=0, hi=20)
     committed_wait_depth: int = _f(0, "clusters", "committed: 0: a cluster waits for the new plans of the conflicting "
                                    "clusters with a smaller leader (chains grow with the fleet); D > 0: clusters wait in "
                                    "the order of their colours in the graph of conflicting clusters, no chain is longer "

@@ -75,7 +75,8 @@ class PlanMessage:
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen (committed variant: the plan is a kept committed one).
     turns_until: committed variant, in a commit: the sender's conflict component takes turns instead of
-    planning together up to this step (-1: it does not).
+    planning together up to this step (-1: it does not). refs_digest: committed variant, in a commit: the digest of the
+    sender's references after this step's state list (:meth:`common.scenario.FleetReferences.digest`; 0: none).
     """
 
     sender: int
@@ -89,6 +90,7 @@ class PlanMessage:
     consistent: bool = False
     infeasible: bool = False
     turns_until: int = -1
+    refs_digest: int = 0
     schema: int = SCHEMA_VERSION
 
 

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import bisect
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,8 @@ class ReferencePath:
         # continuous yaw along the path, so interpolation never crosses a 2 pi jump
         self.yaw = np.unwrap(self.points[:, 2])
         self.arc_lengths = self.s.tolist()  # s as a list, for bisect (a tenth of the cost of np.searchsorted's call)
+        self.digest = hashlib.blake2b(np.array([speed_mps, decel_mps2]).tobytes() + self.points.tobytes(),
+                                      digest_size=8).digest()  # FleetReferences.digest
 
     def speed_at(self, s: np.ndarray | float, stop_s: float | None = None) -> np.ndarray:
         """Reference speed at arc length s, braking to stop at the goal (or at ``stop_s``)."""
@@ -492,11 +495,28 @@ class FleetReferences:
         self.replans += 1
         return True
 
+    def digest(self) -> int:
+        """A 63-bit digest (> 0) of everything the next :meth:`update` starts from: each vehicle's path, progress and
+        time of the last update, the timers and who waits for whom. Two agents with the same digest that see the same
+        state list derive the same references (an agent that missed a state list can derive other ones from then
+        on)."""
+        h = hashlib.blake2b(digest_size=8)
+        for j, tr in enumerate(self.trackers):
+            h.update(tr.path.digest)
+            h.update(np.array([_nan(tr.s), _nan(tr.t_s), _nan(self._still_since[j]), _nan(self._moved_at.get(j)),
+                               _nan(self._moved_from.get(j)), _nan(self.stop_s.get(j))], dtype=float).tobytes())
+            h.update(np.array(self.waits_for.get(j, ()), dtype=np.int64).tobytes() + b"|")
+        return int.from_bytes(h.digest(), "little") >> 1 | 1
+
     def trajectory(self, j: int, steps: int, dt_s: float) -> np.ndarray:
         """Reference (steps, 4) [x, y, yaw, v] of vehicle j from its current progress (stopping where it
         waits for another vehicle, if it does)."""
         tr = self.trackers[j]
         return tr.path.trajectory(tr.s or 0.0, steps, dt_s, self.stop_s.get(j))
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else float(x)
 
 
 def _cut_cycles(edges: dict[int, set[int]]) -> None:

@@ -150,11 +150,13 @@ def test_a_chain_of_three_clusters_with_depth_two_holds_one_of_them_in_turn():
         {0: 0, 2: 1, 4: None}, {0: None, 2: 0, 4: 1}, {0: 1, 2: None, 4: 0}]
 
 
-@pytest.mark.parametrize("depth, rounds", [(0, 4), (1, 2)])
-def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth, rounds):
-    # the formation of 16 starts with chains of two clusters that wait for each other (4 rounds: leader, member,
-    # next leader, its member); one cluster per chain: 2 rounds, the others keep their plans in turn
-    cfg = build_config({}, ["sim.duration_s=2", f"controller.committed_wait_depth={depth}", "sim.timing=ideal"])
+@pytest.mark.parametrize("depth, alike_max, rounds", [(0, 0, 4), (1, 0, 2), (0, 12, 2), (1, 12, 2)])
+def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth, alike_max, rounds):
+    # the formation of 16 starts with chains of two clusters that wait for each other (led: 4 rounds: leader, member,
+    # next leader, its member; solved alike: 2, the members' commits); one cluster per chain: 2 rounds, the others keep
+    # their plans in turn (alike: some clusters' members do not all hear the same vehicles, and are led)
+    cfg = build_config({}, ["sim.duration_s=2", f"controller.committed_wait_depth={depth}", "sim.timing=ideal",
+                            f"controller.committed_alike_max={alike_max}"])
     out = simulate(formation(16, 1, cfg), cfg, "scdmpc")
     assert out.summary["sync_rounds_max"] == rounds
     assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
@@ -492,8 +494,9 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
 
         monkeypatch.setattr(Relay, "_send", send)
     seen: dict[int, set[str]] = {}
+    # clusters led (their leader sends the plans): a cluster solved alike by its members has no leader's plans to lose
     cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=5", "network.wifi.delay_ms=5",
-                            "sim.compute_per_work_us=1"])
+                            "sim.compute_per_work_us=1", "controller.committed_alike_max=0"])
     summary = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc",
                        inspect=lambda k, cs: seen.__setitem__(k, {c.result.metrics.status for c in cs if c.result})).summary
     return summary, seen, dropped.get("msg"), dropped.get("resent", [])
@@ -711,40 +714,56 @@ def test_vehicles_whose_committed_plans_meet_after_the_window_are_found_and_re_p
     assert agent._broken([0, 1, 2]) == []
 
 
-def test_a_broken_group_is_solved_alike_by_every_member_with_no_message_within_the_step():
+@pytest.mark.parametrize("alike_max", [0, 12])
+def test_a_cluster_solved_alike_gives_every_member_the_same_plans_with_no_message_within_the_step(alike_max):
     """Ethernet 100 ms (jitter 20), 5 % loss, 8 vehicles: a leader's plans come after its members' deadline, so
     vehicles end up on plans that part only over the robust window (broken pairs). Every member of a broken group
-    solves the group's OCP itself: the plans its members apply in that step keep d_safe pairwise over the whole
-    horizon (each member applied its part of one solution), no cluster message is sent for it, and nobody
-    collides. (With the leader's plans sent instead, they came late again, and the violation crept one sample
-    closer every step until the vehicles collided: results.md §23.)"""
+    (``alike_max`` 0) or of any cluster (12) solves the group's OCP itself: every member got the same plans for all of
+    them (one solution), no leader's plans came, the plans the members apply keep d_safe pairwise over the whole
+    horizon, and nobody collides. (With the leader's plans sent instead, they came late again, and the violation
+    crept one sample closer every step until the vehicles collided: results.md §23.)"""
     cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=100", "network.eth.jitter_ms=20",
-                            "network.eth.loss=0.05", "network.wifi.loss=0.05"])
+                            "network.eth.loss=0.05", "network.wifi.loss=0.05", f"controller.committed_alike_max={alike_max}"])
     d_safe = cfg.controller.safety_distance_m
     groups = []
 
     def check(step, controllers):
-        applied = {}
+        solved: dict[tuple[int, ...], list] = {}
         for c in controllers:
-            if c.s is not None and c.s.redundant and c.result.metrics.status == "ok":
-                assert c.s.plans_msg is None  # no leader's plans came (none were sent)
-                applied.setdefault(c.s.cluster, {})[c.id] = c.result.plans[c.id]
-        for group, plans in applied.items():
-            groups.append((step, group, sorted(plans)))
-            ids = sorted(plans)
+            s = c.s
+            if s is not None and s.step == step and s.redundant and s.group_plans is not None:
+                assert s.plans_msg is None  # no leader's plans came (none were sent)
+                solved.setdefault(s.cluster, []).append(c)
+        for group, members in solved.items():
+            groups.append((step, group, len(members)))
+            for c in members[1:]:
+                assert np.array_equal(c.s.group_plans, members[0].s.group_plans), (step, group, c.id)
+            applied = {c.id: c.result.plans[c.id] for c in members if c.result.metrics.status == "ok"}
+            ids = sorted(applied)
             for i, a in enumerate(ids):
                 for b in ids[i + 1:]:
-                    d = min_distance_between_samples(plans[a][1:, :2], plans[b][1:, :2])
+                    d = min_distance_between_samples(applied[a][1:, :2], applied[b][1:, :2])
                     assert d >= d_safe - 5e-3, (step, group, a, b, d)
 
-    out = simulate(formation(8, 1, cfg), cfg, "scdmpc", inspect=check)
-    assert any(len(ids) > 1 for _, _, ids in groups), groups  # not vacuous: groups were solved alike
-    assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= d_safe - 0.01
+    s = simulate(formation(8, 1, cfg), cfg, "scdmpc", inspect=check).summary
+    assert sum(n > 1 for _, _, n in groups) >= (1 if alike_max == 0 else 20), groups  # not vacuous
+    assert s["collisions"] == 0 and s["min_distance_m"] >= d_safe - 0.01
 
 
-def test_a_broken_group_whose_members_hear_different_vehicles_is_led_as_before():
-    """Solved alike only if every member hears the same vehicles (else their OCPs could differ); decided from the state
-    list, the same in every agent."""
+def test_clusters_solved_alike_or_led_take_the_same_decisions_when_every_message_is_in_time():
+    """Without delays, solving a cluster in every member changes no decision (the solvers are deterministic): the same
+    trajectory to the bit, with fewer message rounds."""
+    out = {}
+    for alike_max in (0, 12):
+        cfg = build_config({}, ["sim.duration_s=6", f"controller.committed_alike_max={alike_max}"])
+        out[alike_max] = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc")
+    assert np.array_equal(out[0].trajectory, out[12].trajectory)
+    assert out[12].summary["sync_rounds_max"] < out[0].summary["sync_rounds_max"]
+
+
+def test_a_group_is_solved_alike_only_if_its_members_hear_the_same_vehicles_and_had_the_same_references():
+    """Else their OCPs could differ; decided from the state list and the commits of the commands the members follow,
+    the same in every agent."""
     sc = family_scenario("crossing", 3, 1, CFG)
     agent = CommittedAgent(0, sc.paths(CFG), CFG, None)
     from agent.committed import CommitStep
@@ -753,9 +772,12 @@ def test_a_broken_group_whose_members_hear_different_vehicles_is_led_as_before()
     states[:, 0] = [0.0, 0.5, 0.5 + r - 0.1]  # 2 hears 1 but not 0
     agent.s = CommitStep(step=2, sim_time_ns=0, deadline_ns=None, states=states, controlled=np.ones(3, bool),
                          in_range=(1,), recipients=(1,))
-    assert not agent._hear_alike((0, 1))
+    agent._turns = {0: {1: (-1, 7)}, 1: {1: (-1, 7)}}  # both followed their commands of step 1, with the same digest
+    assert not agent._alike((0, 1))
     states[2, 0] = 0.6 + r  # 2 is beyond both
-    assert agent._hear_alike((0, 1))
-    off = CommittedAgent(0, sc.paths(CFG), build_config({}, ["controller.committed_broken_redundant=false"]), None)
-    off.s = agent.s
-    assert not off._hear_alike((0, 1))
+    assert agent._alike((0, 1))
+    agent._turns[1][1] = (-1, 8)  # 1's references were not mine
+    assert not agent._alike((0, 1))
+    agent._turns[1][1] = (-1, 7)
+    agent.s.command_steps = {1: 0}  # 1 follows an older command: its digest of step 1 is not known to all
+    assert not agent._alike((0, 1))

@@ -190,3 +190,27 @@ def test_a_vehicle_far_off_its_path_gets_a_new_path_from_where_it_stands():
     assert refs.replans == 1
     assert np.hypot(*(refs.trackers[0].path.points[0, :2] - here[:2])) < 1e-6
     assert np.hypot(*(refs.trackers[0].path.points[-1, :2] - np.array([2.0, 2.6]))) < 1e-6
+
+
+def test_the_digest_is_the_same_for_the_same_states_seen_and_tells_an_agent_that_missed_one():
+    """Two agents that saw the same state lists have the same digest; one that missed the list on which a vehicle began
+    to rest beside its goal (its progress and its timer are not the others') has another."""
+    a, b = (FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=REST) for _ in range(2))
+    assert a.digest() == b.digest() > 0
+    goal = a.paths[0].points[-1, :3]
+    beside = np.array([[goal[0] + 0.09, goal[1] + 0.02, goal[2], 0.0, 0.0]])
+    moving = np.array([[goal[0] + 0.09, goal[1] - 0.3, goal[2], 0.3, 0.0]])
+    for refs in (a, b):
+        refs.update(moving, 0.0)
+    assert a.digest() == b.digest()
+    times = [0.2 * k for k in range(1, 7)]
+    a.update(beside, times[0])  # b misses this one
+    for t in times[1:]:
+        a.update(beside, t)
+        b.update(beside, t)
+    assert a.digest() != b.digest()
+    c = FleetReferences(SCENARIO.paths(CFG), CFG.vehicle.max_speed_mps, replan=REST)
+    c.update(moving, 0.0)
+    for t in times:
+        c.update(beside, t)
+    assert c.digest() == a.digest()  # a third agent that saw every list agrees with a
