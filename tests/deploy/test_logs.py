@@ -22,7 +22,7 @@ from mcap.writer import Writer
 from common import codec
 from common.config import build_config
 from common.keys import Keys
-from common.messages import PHASE_CLUSTER, AgentMetrics, PlanMessage, StepRecord, VehicleStates
+from common.messages import PHASE_COMMIT, AgentMetrics, PlanMessage, StepRecord, VehicleStates
 from common.nodes import Node
 from common.scenario import Scenario, formation
 from common.transport import endpoint, free_tcp_port, open_session, reliable_put, session_config
@@ -150,25 +150,25 @@ def test_rerun_catches_a_deliberately_altered_message(simulated_run, tmp_path, c
     target = {"done": False, "step": None}
 
     def alter(topic: str, data: bytes) -> bytes | None:
-        if target["done"] or keys.link_ends(topic) != (0, 1):
+        if keys.link_ends(topic) != (0, 1):
             return None
         msg = codec.decode(data)
-        if msg.phase != PHASE_CLUSTER or 1 not in msg.vehicle_ids.tolist():
+        if msg.phase != PHASE_COMMIT or msg.step < 2 or msg.step != (target["step"] or msg.step):
             return None
         target.update(done=True, step=msg.step)
-        plans = msg.plans.copy()
-        # 1 cm on one predicted position of the plan that cluster leader 0 made for vehicle 1, which agent 1 applies
-        plans[list(msg.vehicle_ids).index(1), 5, 0] += 0.01
-        return codec.encode(PlanMessage(**{**msg.__dict__, "plans": plans}))
+        # 20 cm on the start of agent 0's commit to agent 1 (every copy): at the next step agent 1 finds vehicle 0 off
+        # that plan
+        return codec.encode(PlanMessage(**{**msg.__dict__, "plans": msg.plans + np.array([0.2, 0, 0, 0, 0])}))
 
     _rewrite(out / "run.mcap", tmp_path / "altered.mcap", alter)
     assert target["done"]
-    # the receiver computes from the altered input; the sender's recorded output no longer matches it
-    for agent in (1, 0):
+    # the receiver computes from the altered input (the commit counts at the next step); the sender's recorded
+    # output no longer matches it
+    for agent, step in ((1, target["step"] + 1), (0, target["step"])):
         assert main(["rerun", str(tmp_path / "altered.mcap"), "--agent", str(agent)]) == 1
         text = capsys.readouterr().out
-        assert f"agent {agent}: DIVERGES at step {target['step']}," in text and "field" in text, text
-    assert "field plans" in text and "max abs difference 0.01" in text
+        assert f"agent {agent}: DIVERGES at step {step}," in text and "field" in text, text
+    assert "field plans" in text and "max abs difference 0.2" in text
 
 
 def test_rerun_of_a_modelled_run_replays_its_events_and_catches_an_altered_one(modelled_run, tmp_path):
@@ -182,25 +182,24 @@ def test_rerun_of_a_modelled_run_replays_its_events_and_catches_an_altered_one(m
     target = {"done": False, "step": None}
 
     def alter(topic: str, data: bytes) -> bytes | None:
-        # 1 cm on one predicted position of the first plan that cluster leader 0 made for agent 1 (which it applies)
-        if target["done"] or topic != keys.event(1):
+        # 20 cm on the start of the first commit of agent 0 that agent 1 gets from step 2 on (every copy): at the next
+        # step agent 1 finds vehicle 0 off that plan, and holds
+        if topic != keys.event(1):
             return None
         ev = codec.decode(data)
         if ev.kind != "plan":
             return None
         msg = codec.decode(ev.payload.tobytes())
-        if msg.sender != 0 or msg.phase != PHASE_CLUSTER or 1 not in msg.vehicle_ids.tolist():
+        if msg.sender != 0 or msg.phase != PHASE_COMMIT or msg.step < 2 or msg.step != (target["step"] or msg.step):
             return None
         target.update(done=True, step=msg.step)
-        plans = msg.plans.copy()
-        plans[list(msg.vehicle_ids).index(1), 5, 0] += 0.01
-        payload = codec.encode(PlanMessage(**{**msg.__dict__, "plans": plans}))
+        payload = codec.encode(PlanMessage(**{**msg.__dict__, "plans": msg.plans + np.array([0.2, 0, 0, 0, 0])}))
         return codec.encode(replace(ev, payload=np.frombuffer(payload, dtype=np.uint8)))
 
     _rewrite(out / "run.mcap", tmp_path / "altered.mcap", alter)
     assert target["done"]
     d = rerun(open_run_log(tmp_path / "altered.mcap"), Node.agent(1)).divergence
-    assert d is not None and d.step == target["step"] and d.field == "plans" and "max abs difference 0.01" in d.rerun, d
+    assert d is not None and d.step == target["step"] + 1 and d.field == "plans", d
 
 
 def test_replay_schedule_orders_filters_and_renames(simulated_run):
