@@ -467,11 +467,11 @@ def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
     assert max(colour.values(), default=0) <= max((len(v) for v in adj.values()), default=0)  # at most degree + 1
 
 
-def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]], object, list]:
+def _statuses(monkeypatch, drop: tuple | None, alike_max: int) -> tuple[dict, dict[int, set[str]], object, list]:
     """Crossing 4 on the simulated time line (5 ms links, a compute node 5 times as fast as this machine, so
     that no solve misses a deadline by itself); ``drop`` = (kind, step, phase, receiver): that one message
-    is lost (every copy of it). Returns the summary, the statuses of every step, the dropped message and the
-    commits sent again to the receiver (answers to its requests)."""
+    is lost (every copy of it); ``alike_max``: ``controller.committed_alike_max``. Returns the summary, the statuses
+    of every step, the dropped message and the commits sent again to the receiver (answers to its requests)."""
     from common import codec
     from common.messages import PHASE_RESENT, PlanMessage
     from lab_sim.core import CommandDelivery, Dropped, PlanDelivery, Relay, StateDelivery
@@ -494,22 +494,24 @@ def _statuses(monkeypatch, drop: tuple | None) -> tuple[dict, dict[int, set[str]
 
         monkeypatch.setattr(Relay, "_send", send)
     seen: dict[int, set[str]] = {}
-    # clusters led (their leader sends the plans): a cluster solved alike by its members has no leader's plans to lose
     cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=5", "network.wifi.delay_ms=5",
-                            "sim.compute_per_work_us=1", "controller.committed_alike_max=0"])
+                            "sim.compute_per_work_us=1", f"controller.committed_alike_max={alike_max}"])
     summary = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc",
                        inspect=lambda k, cs: seen.__setitem__(k, {c.result.metrics.status for c in cs if c.result})).summary
     return summary, seen, dropped.get("msg"), dropped.get("resent", [])
 
 
-@pytest.mark.parametrize("drop", [("state", 0, None, 1), ("state", 8, None, 0), ("command", 8, None, 2),
-                                  ("plan", 8, 4, 1), ("plan", 8, 3, 2)],
-                         ids=["state list of step 0", "state list", "command", "leader's plans", "commit"])
-def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop):
+# clusters solved alike (the default) and led (their leader sends the plans, which can be lost)
+@pytest.mark.parametrize("drop, alike_max", [(("state", 0, None, 1), 12), (("state", 8, None, 0), 12),
+                                             (("command", 8, None, 2), 12), (("plan", 8, 3, 2), 12),
+                                             (("state", 8, None, 0), 0), (("plan", 8, 4, 1), 0), (("plan", 8, 3, 2), 0)],
+                         ids=["state list of step 0", "state list", "command", "commit", "state list, led",
+                              "leader's plans, led", "commit, led"])
+def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop, alike_max):
     from common.messages import PHASE_COMMIT
 
-    _, base, _, _ = _statuses(monkeypatch, None)
-    summary, seen, msg, resent = _statuses(monkeypatch, drop)
+    _, base, _, _ = _statuses(monkeypatch, None, alike_max)
+    summary, seen, msg, resent = _statuses(monkeypatch, drop, alike_max)
     assert msg is not None  # the message existed and was dropped
     commit = getattr(msg, "phase", None) == PHASE_COMMIT
     k = msg.step + (1 if commit else 0)  # a commit is used in the next step
