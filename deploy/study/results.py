@@ -223,9 +223,13 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
         ax.set_title(f"Maximum computation time{title}")
         written.append(save(fig, out / f"fig_computation{suffix}.png", dpi=110))
 
-    sweep = delay_sweep(rows)
-    if sweep:
-        written.append(sweep_figure(out, sweep))
+    # one delay-sweep figure per loss probability (lines of different losses in one figure would be averaged together)
+    losses = sorted({float(r.get("loss") or 0.0) for r in rows})
+    for loss in losses:
+        sweep = delay_sweep([r for r in rows if float(r.get("loss") or 0.0) == loss])
+        if sweep:
+            name = "fig_delay_sweep.png" if len(losses) == 1 else f"fig_delay_sweep_loss{loss:g}.png"
+            written.append(sweep_figure(out, sweep, name, "" if len(losses) == 1 else f", loss {loss:g}"))
     return written
 
 
@@ -254,7 +258,7 @@ def delay_sweep(rows: list[dict[str, Any]]) -> dict[tuple, dict[float, dict[str,
     return agg
 
 
-def sweep_figure(out: Path, sweep: dict) -> Path:
+def sweep_figure(out: Path, sweep: dict, name: str = "fig_delay_sweep.png", title: str = "") -> Path:
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 8))
     panels = (("path", "avg. cumulative path deviation [m]"), ("min_distance", "minimum distance [m] (min over seeds)"),
@@ -272,8 +276,8 @@ def sweep_figure(out: Path, sweep: dict) -> Path:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle("Delay sweep (mean over seeds; line style: WiFi delay)")
-    return save(fig, out / "fig_delay_sweep.png", dpi=110)
+    fig.suptitle(f"Delay sweep (mean over seeds; line style: WiFi delay{title})")
+    return save(fig, out / name, dpi=110)
 
 
 def write_outputs(out: Path, rows: list[dict[str, Any]], spec: Any, with_figures: bool = True) -> None:

@@ -190,3 +190,16 @@ def test_a_terminated_sweep_stops_its_runs_and_writes_the_finished_ones(tmp_path
         assert (out / "results.csv").is_file() and (out / "table.md").is_file()
     finally:
         _kill_sweep(proc, out)
+
+
+def test_a_delay_sweep_with_several_losses_draws_one_figure_per_loss(tmp_path):
+    from deploy.study.results import figures
+
+    rows = [{"run_id": f"r{e}-{loss}", "status": "reached", "controller": "scdmpc", "vehicles": 4, "seed": 1,
+             "eth_delay_ms": e, "wifi_delay_ms": 0.0, "loss": loss, "path_deviation_m": 1.0 + (loss or 0.0),
+             "min_distance_m": 0.26, "deadline_misses": 0, "fallbacks": 0, "collisions": 0}
+            for e in (0.0, 20.0) for loss in (None, 0.1)]
+    names = sorted(p.name for p in figures(tmp_path, rows))
+    assert names == ["fig_delay_sweep_loss0.1.png", "fig_delay_sweep_loss0.png"]
+    (tmp_path / "one").mkdir()
+    assert [p.name for p in figures(tmp_path / "one", [r for r in rows if r["loss"] is None])] == ["fig_delay_sweep.png"]
