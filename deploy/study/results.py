@@ -223,7 +223,13 @@ def figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
         ax.set_title(f"Maximum computation time{title}")
         written.append(save(fig, out / f"fig_computation{suffix}.png", dpi=110))
 
-    # one delay-sweep figure per loss probability (lines of different losses in one figure would be averaged together)
+    return written + sweep_figures(out, rows)
+
+
+def sweep_figures(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
+    """The delay-sweep figures, if the grid has a sweep: one per loss probability (the lines of different losses in
+    one figure would be averaged together)."""
+    written = []
     losses = sorted({float(r.get("loss") or 0.0) for r in rows})
     for loss in losses:
         sweep = delay_sweep([r for r in rows if float(r.get("loss") or 0.0) == loss])
