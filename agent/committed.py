@@ -284,7 +284,7 @@ class CommitStep:
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
     turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
     moving: bool | None = None  # taking turns: whether I re-plan in this step (None: not taking turns)
-    redundant: bool = False  # every member of my cluster solves its OCP alike: nobody waits for a leader's plans
+    alike: bool = False  # every member of my cluster solves its OCP alike: nobody waits for a leader's plans
     group_plans: np.ndarray | None = None  # the plans (M, T+1, 5) my cluster's OCP gave me (leader, or solved alike)
     solver_time_ns: int = 0
     solver_failures: int = 0
@@ -384,7 +384,7 @@ class CommittedAgent(SingleVehicleAgent):
             out = self._decide(s.committed[self.id], "at goal", held=False, depth=0)
         elif s.moving is False:
             out = self._decide(s.committed[self.id], "turn", held=False, depth=0)
-        elif s.leader == self.id or s.redundant:
+        elif s.leader == self.id or s.alike:
             out = self._lead()
         else:
             msg = s.plans_msg
@@ -461,7 +461,7 @@ class CommittedAgent(SingleVehicleAgent):
             return s.missing
         if self.id not in s.committed or s.void or self.id in s.parked:
             return ()
-        if s.leader != self.id and not s.redundant:
+        if s.leader != self.id and not s.alike:
             return () if s.plans_msg is not None else (s.leader,)
         return tuple(q for q in s.higher if q not in s.inbox)
 
@@ -514,7 +514,7 @@ class CommittedAgent(SingleVehicleAgent):
             # not agree, whatever the messages said; the state list shows it to everyone alike
             s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
         if s.turns_until >= s.step and len(component) > 1:
-            s.cluster, s.higher, s.redundant = (self.id,), (), False
+            s.cluster, s.higher, s.alike = (self.id,), (), False
             broken = self._broken(component)
             if broken and s.step % 2 == 0:
                 # vehicles whose committed plans break d_safe later in the horizon (one on its new plan, the other's
@@ -524,7 +524,7 @@ class CommittedAgent(SingleVehicleAgent):
                 group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
                 s.moving = self.id in group
                 s.cluster = group if s.moving else (self.id,)
-                s.redundant = len(s.cluster) > 1 and self.cfg.controller.committed_broken_redundant \
+                s.alike = len(s.cluster) > 1 and self.cfg.controller.committed_broken_alike \
                     and self._alike(s.cluster)
             else:
                 colour = greedy_colouring(s.conflicts, component)
@@ -541,7 +541,7 @@ class CommittedAgent(SingleVehicleAgent):
         if mine is None:  # not my cluster's turn: it keeps its committed plans
             s.cluster, s.higher, s.moving = (self.id,), (), False
             return
-        s.redundant = 1 < len(s.cluster) <= self.cfg.controller.committed_alike_max and self._alike(s.cluster)
+        s.alike = 1 < len(s.cluster) <= self.cfg.controller.committed_alike_max and self._alike(s.cluster)
         s.higher = tuple(sorted({q for j in s.cluster for q in s.conflicts.get(j, ()) if q not in s.cluster
                                  and q in leader_of and rank[leader_of[q]] is not None and rank[leader_of[q]] < mine}))
 
@@ -557,7 +557,7 @@ class CommittedAgent(SingleVehicleAgent):
         same references at the previous step (the digests in the commits of the commands the members follow): then each
         knows the same committed plans around the group (the vehicles that can conflict with a member are within its
         hearing radius), derives the same references from this state list, and sets up the same OCP, and the group is
-        solved by every member alike, with no message within the step (``controller.committed_broken_redundant``,
+        solved by every member alike, with no message within the step (``controller.committed_broken_alike``,
         ``controller.committed_alike_max``). Every agent derives the same."""
         s = self.s
         xy = s.states[:, :2]
@@ -681,7 +681,7 @@ class CommittedAgent(SingleVehicleAgent):
             plans = mine
         s.group_plans = plans
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
-        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.redundant else []
+        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.alike else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
 

@@ -101,7 +101,7 @@ class ControllerConfig:
     committed_turns_steps: int = _f(10, "steps", "committed: after a deadline miss (a message waited for in vain), the "
                                     "agent's conflict component takes turns (one vehicle re-plans per step, alone, nobody waits) for this many steps",
                                     lo=0, hi=100_000)
-    committed_broken_redundant: bool = _f(True, "-", "committed: taking turns, a broken group (vehicles whose plans in force "
+    committed_broken_alike: bool = _f(True, "-", "committed: taking turns, a broken group (vehicles whose plans in force "
                                           "part only over the robust window) is solved by every member alike, with no message "
                                           "within the step, where the members hear the same vehicles and had the same references; "
                                           "false: its leader solves it and sends the plans")

@@ -733,7 +733,7 @@ def test_a_cluster_solved_alike_gives_every_member_the_same_plans_with_no_messag
         solved: dict[tuple[int, ...], list] = {}
         for c in controllers:
             s = c.s
-            if s is not None and s.step == step and s.redundant and s.group_plans is not None:
+            if s is not None and s.step == step and s.alike and s.group_plans is not None:
                 assert s.plans_msg is None  # no leader's plans came (none were sent)
                 solved.setdefault(s.cluster, []).append(c)
         for group, members in solved.items():
