@@ -71,6 +71,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -260,6 +261,47 @@ def _grow(group: set[int], frontier: list[int], adj: dict[int, tuple[int, ...]],
     return group
 
 
+class CommitInfo(NamedTuple):
+    """What a vehicle's commit of a step reported besides its plan."""
+
+    turns_until: int  # its conflict component takes turns up to this step (-1: it does not)
+    refs_digest: int  # the digest of its references after that step's state list
+    alike_ready: bool  # it had the time to solve its cluster alike (PlanMessage.alike_ready)
+
+
+NO_COMMIT = CommitInfo(-1, 0, False)  # what is known of a commit that has not come
+
+
+@dataclass
+class AlikeGate:
+    """Whether a real-time agent has the time to solve its cluster's OCP itself (:attr:`CommittedAgent.alike_ready`), from
+    how long its steps take: a step longer than ``budget`` of the period makes it not ready for ``holdoff_steps`` steps;
+    then it tries again, and a try that fails makes the next hold-off twice as long. Its process shell feeds it (the real-time
+    clock only: the simulated clocks model a compute node per agent, which always has the time)."""
+
+    budget: float  # fraction of the period (controller.committed_alike_budget)
+    holdoff_steps: int  # controller.committed_alike_holdoff_steps
+    ready: bool = True
+    hold: int = 0  # steps left not ready
+    next_hold: int = 0  # the hold-off after the next failed try (0: none has failed yet)
+
+    @classmethod
+    def held(cls, budget: float, holdoff_steps: int) -> AlikeGate:
+        """A gate that starts not ready, as if a try had failed at the start."""
+        return cls(budget, holdoff_steps, ready=False, hold=holdoff_steps, next_hold=holdoff_steps)
+
+    def observe(self, elapsed_ns: int, period_ns: int) -> bool:
+        """One step took ``elapsed_ns`` (state list to command) of a ``period_ns`` period: ready for the next commit?"""
+        if elapsed_ns > self.budget * period_ns:
+            if self.ready:  # a try failed (or the first step over the budget)
+                self.next_hold = self.next_hold * 2 if self.next_hold else self.holdoff_steps
+            self.hold = self.next_hold
+        elif self.hold:
+            self.hold -= 1
+        self.ready = self.hold == 0
+        return self.ready
+
+
 @dataclass
 class CommitStep:
     """Everything agent i knows and has done in one step; created by :meth:`CommittedAgent.begin_step`."""
@@ -272,6 +314,7 @@ class CommitStep:
     in_range: tuple[int, ...]  # vehicles within the hearing radius (whose commits I listen to)
     recipients: tuple[int, ...]  # vehicles within the sending radius (who get my commit)
     refs_digest: int = 0  # my references' digest after this step's state list (sent in my commit)
+    alike_ready: bool = True  # I have the time to solve my cluster alike in the next step (sent in my commit)
     command_steps: dict[int, int] = field(default_factory=dict)  # vehicle -> step of the command it follows (lab)
     committed: dict[int, np.ndarray] = field(default_factory=dict)  # vehicle -> committed plan (me, known ones in range)
     missing: tuple[int, ...] = ()  # vehicles in range whose previous commit has not arrived (yet)
@@ -310,8 +353,10 @@ class CommittedAgent(SingleVehicleAgent):
         # vehicle -> {step: the plan it applied}, me included; a commit of the next step can come before
         # this step's state list (its sender got the state list first), so plans are kept by step
         self._plans: dict[int, dict[int, np.ndarray]] = {}
-        # vehicle -> {step: (the turns_until, the refs_digest) its commit reported}
-        self._turns: dict[int, dict[int, tuple[int, int]]] = {}
+        # vehicle -> {step: what its commit reported besides the plan}
+        self._turns: dict[int, dict[int, CommitInfo]] = {}
+        # whether I have the time to solve my cluster alike, in my commits (set by a real-time shell, AlikeGate)
+        self.alike_ready = True
         self._early: dict[int, list[PlanMessage]] = {}
         self._resent: set[tuple[int, int]] = set()  # (requester, step) of the commits of mine sent again
 
@@ -329,7 +374,7 @@ class CommittedAgent(SingleVehicleAgent):
         in_range, recipients = self._within(states, self.hearing_m, self.sending_m)
         self.s = CommitStep(step=states_msg.step, sim_time_ns=states_msg.sim_time_ns, deadline_ns=deadline_ns,
                             states=states, controlled=states_msg.controlled_mask(), in_range=in_range,
-                            recipients=recipients, refs_digest=self.refs.digest(),
+                            recipients=recipients, refs_digest=self.refs.digest(), alike_ready=self.alike_ready,
                             command_steps=self._command_steps(states_msg))
         self._classify()
         for msg in self._early.pop(self.s.step, []):
@@ -359,7 +404,8 @@ class CommittedAgent(SingleVehicleAgent):
             return []
         if len(msg.plans) != 1:
             return []
-        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float), msg.turns_until, msg.refs_digest)
+        self._keep_plan(msg.sender, msg.step, np.asarray(msg.plans[0], dtype=float),
+                        CommitInfo(msg.turns_until, msg.refs_digest, msg.alike_ready))
         if s is None:
             return []
         if msg.step == s.step and msg.phase == PHASE_COMMIT:
@@ -419,12 +465,12 @@ class CommittedAgent(SingleVehicleAgent):
                 out[q] = min(c, states_msg.step - 1)
         return out
 
-    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray, turns_until: int, refs_digest: int) -> None:
-        """Keep a vehicle's plan of a step (and the turns_until and refs_digest its commit reported); plans older than one
+    def _keep_plan(self, vehicle: int, step: int, plan: np.ndarray, info: CommitInfo) -> None:
+        """Keep a vehicle's plan of a step (and what else its commit reported); plans older than one
         horizon are dropped (the plan of a command still followed can be that old, if the later ones did
         not reach the vehicle)."""
         plans, turns = self._plans.setdefault(vehicle, {}), self._turns.setdefault(vehicle, {})
-        plans[step], turns[step] = plan, (turns_until, refs_digest)
+        plans[step], turns[step] = plan, info
         for old in [k for k in plans if k < step - self.n_p]:
             del plans[old]
             turns.pop(old, None)
@@ -449,10 +495,11 @@ class CommittedAgent(SingleVehicleAgent):
         if plan is None or self.id not in msg.vehicle_ids.tolist() or asked in self._resent:
             return []
         self._resent = {a for a in self._resent if a[1] > msg.step - self.n_p} | {asked}
+        info = self._turns[self.id][msg.step]
         answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
-                             plans=plan[None].copy(), final=True, turns_until=self._turns[self.id][msg.step][0],
-                             refs_digest=self._turns[self.id][msg.step][1])
+                             plans=plan[None].copy(), final=True, turns_until=info.turns_until,
+                             refs_digest=info.refs_digest, alike_ready=info.alike_ready)
         return [answer] * self.cfg.controller.committed_resend_copies
 
     def _waiting_for(self) -> tuple[int, ...]:
@@ -508,7 +555,7 @@ class CommittedAgent(SingleVehicleAgent):
         # against everyone's committed plans; nobody waits for anybody
         component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
             if self.id in planners else []
-        s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, (-1, 0))[0] for q in component), default=-1)
+        s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, NO_COMMIT).turns_until for q in component), default=-1)
         if any(self._not_taken(q) for q in component):
             # a vehicle is not on the plan it committed (its command came late or was lost): its cluster did
             # not agree, whatever the messages said; the state list shows it to everyone alike
@@ -565,10 +612,10 @@ class CommittedAgent(SingleVehicleAgent):
         if not all(h == hears[0] for h in hears):
             return False
         # the same references: every member follows its command of the previous step, and the commit of it (which all
-        # members hold, else they wait for it) reports the same digest of its references then
-        digests = {self._turns.get(j, {}).get(s.step - 1, (-1, 0))[1] if s.command_step(j) == s.step - 1 else 0
-                   for j in group}
-        return len(digests) == 1 and 0 not in digests
+        # members hold, else they wait for it) reports the same digest of its references then, and that it has the time
+        infos = [self._turns.get(j, {}).get(s.step - 1, NO_COMMIT) if s.command_step(j) == s.step - 1 else NO_COMMIT
+                 for j in group]
+        return len({i.refs_digest for i in infos}) == 1 and infos[0].refs_digest != 0 and all(i.alike_ready for i in infos)
 
     def _broken(self, component: list[int]) -> list[tuple[int, int]]:
         """The pairs of vehicles of ``component`` (sorted) whose committed plans keep d_safe (less the check's
@@ -821,7 +868,7 @@ class CommittedAgent(SingleVehicleAgent):
             # may follow plans made with mine); my component takes turns for a while, which needs no
             # agreement within a step
             turns = max(turns, s.step + self.cfg.controller.committed_turns_steps)
-        self._keep_plan(self.id, s.step, plan, turns, s.refs_digest)
+        self._keep_plan(self.id, s.step, plan, CommitInfo(turns, s.refs_digest, s.alike_ready))
         command = plan_command(self.node, s.step, self.id, s.sim_time_ns, self.dt_s, plan, held)
         metrics = AgentMetrics(sender=self.id, step=s.step, computation_time_ns=0, solver_time_ns=s.solver_time_ns,
                                sync_rounds=depth + 1, outer_iterations=max(s.solves, 1),
@@ -831,7 +878,7 @@ class CommittedAgent(SingleVehicleAgent):
         ids = np.array(sorted((self.id, *s.recipients)), dtype=np.int64)
         commit = PlanMessage(sender=self.id, step=s.step, outer=0, round=depth, phase=PHASE_COMMIT, vehicle_ids=ids,
                              plans=plan[None].copy(), final=True, infeasible=held, turns_until=turns,
-                             refs_digest=s.refs_digest)
+                             refs_digest=s.refs_digest, alike_ready=s.alike_ready)
         return [commit] * self.cfg.controller.committed_copies
 
     def _stamp_time(self) -> None:

@@ -22,6 +22,7 @@ import time
 from dataclasses import replace
 from typing import Any
 
+from agent.committed import AlikeGate, CommittedAgent
 from agent.controller import Controller, activate, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common import codec, sanity
@@ -65,6 +66,7 @@ class AgentShell:
         self._sent = True  # the current step's result has been sent (or there is no step yet)
         self._recv_ns = 0
         self.modelled = fleet_modelled(self.cfg)  # the lab's time line drives this agent (ActivationEvent)
+        self.alike_gate: AlikeGate | None = None  # real time, committed variant: has it the time to solve alike?
 
     def _say(self, text: str) -> None:
         print(f"[agent {self.node.name} {time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
@@ -86,6 +88,9 @@ class AgentShell:
         finally:
             pub.undeclare()
         self.build_s = time.perf_counter() - t0
+        if self.cfg.lab.clock == "realtime" and isinstance(self.core, CommittedAgent):
+            self.alike_gate = self._alike_gate()
+            self.core.alike_ready = self.alike_gate.ready
 
     def run(self) -> int:
         with open_session(self.spec.client_config(self.credential)) as session:
@@ -295,8 +300,35 @@ class AgentShell:
         metrics = replace(result.metrics, computation_time_ns=int(elapsed))
         self.pub_metrics.put(codec.encode(metrics), attachment=stamp_now())
         self._sent = True
+        self._observe_time(metrics.step, elapsed)
         if metrics.status != "ok":
             self._say(f"step {metrics.step}: {metrics.status}, fallback sent")
+
+
+    def _alike_gate(self) -> AlikeGate:
+        """Real time, committed variant: an agent on a machine with more agents than
+        ``controller.committed_alike_agents_per_core`` per core (of those this process may run on) starts led."""
+        cc = self.cfg.controller
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        agents = self.spec.colocated(self.node)
+        if agents > cc.committed_alike_agents_per_core * cores:
+            self._say(f"{agents} agents on {cores} cores: my cluster is led, not solved alike, for the first "
+                      f"{cc.committed_alike_holdoff_steps} steps (controller.committed_alike_agents_per_core)")
+            return AlikeGate.held(cc.committed_alike_budget, cc.committed_alike_holdoff_steps)
+        return AlikeGate(cc.committed_alike_budget, cc.committed_alike_holdoff_steps)
+
+    def _observe_time(self, step: int, elapsed_ns: int) -> None:
+        """Real time, committed variant: tell the controller whether it has the time to solve its cluster alike (its
+        next commit says so), from how long this step took (an untimed first step does not count)."""
+        gate, core = self.alike_gate, self.core
+        if gate is None or not isinstance(core, CommittedAgent) or (step == 0 and self.cfg.lab.untimed_first_step):
+            return
+        was = gate.ready
+        core.alike_ready = gate.observe(elapsed_ns, self.period_ns)
+        if was and not gate.ready:
+            self._say(f"step {step} took {elapsed_ns / 1e6:.0f} ms, over {gate.budget:.0%} of the "
+                      f"{self.period_ns / 1e6:.0f} ms period: my cluster is led, not solved alike, for {gate.hold} steps "
+                      f"(controller.committed_alike_budget)")
 
 
 def main(argv: list[str] | None = None) -> int:

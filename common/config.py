@@ -109,6 +109,16 @@ class ControllerConfig:
                                   "member alike (no leader's plans to wait for: one round less, at the cost of every member "
                                   "solving it), where its members hear the same vehicles and had the same references; a larger "
                                   "one, or 0: its leader solves it and sends the plans", lo=0, hi=20)
+    committed_alike_budget: float = _f(0.6, "1", "committed, real-time clock: an agent whose step (state list to command) "
+                                       "took longer than this fraction of the period says in its commits that it has no time "
+                                       "to solve its cluster alike, and its cluster is led, for committed_alike_holdoff_steps "
+                                       "steps (doubled each time a try fails again); 10: never", lo=0.05, hi=10.0)
+    committed_alike_holdoff_steps: int = _f(25, "steps", "committed, real-time clock: how long an agent over "
+                                            "committed_alike_budget stays led before it tries solving alike again (the first "
+                                            "time; doubled with each failed try)", lo=1, hi=100_000)
+    committed_alike_agents_per_core: float = _f(2.0, "1", "committed, real-time clock: an agent whose machine runs more "
+                                                "agents than this per core starts led (the first steps are the heaviest) and "
+                                                "tries solving alike after committed_alike_holdoff_steps", lo=0.0, hi=1000.0)
     committed_wait_depth: int = _f(0, "clusters", "committed: 0: a cluster waits for the new plans of the conflicting "
                                    "clusters with a smaller leader (chains grow with the fleet); D > 0: clusters wait in "
                                    "the order of their colours in the graph of conflicting clusters, no chain is longer "

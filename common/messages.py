@@ -77,6 +77,8 @@ class PlanMessage:
     turns_until: committed variant, in a commit: the sender's conflict component takes turns instead of
     planning together up to this step (-1: it does not). refs_digest: committed variant, in a commit: the digest of the
     sender's references after this step's state list (:meth:`common.scenario.FleetReferences.digest`; 0: none).
+    alike_ready: committed variant, in a commit: the sender has the time to solve its cluster's OCP itself in the next step
+    (false: a real-time agent over its budget, ``controller.committed_alike_budget``; its cluster is led).
     """
 
     sender: int
@@ -91,6 +93,7 @@ class PlanMessage:
     infeasible: bool = False
     turns_until: int = -1
     refs_digest: int = 0
+    alike_ready: bool = True
     schema: int = SCHEMA_VERSION
 
 

@@ -16,6 +16,7 @@ from common.config import Config, build_config
 from common.errors import ConfigError
 from common.files import write_atomic
 from common.keys import Keys
+from common.nodes import Node, controller_nodes
 from common.scenario import Scenario
 from common.transport import session_config
 
@@ -73,6 +74,11 @@ class RunSpec:
         if spec.controller not in ("scdmpc", "cmpc"):
             raise ConfigError(f"{where}: controller {spec.controller!r}: expected scdmpc or cmpc")
         return spec
+
+    def colocated(self, node: Node) -> int:
+        """How many controller processes of this run (``node`` included) run on ``node``'s host."""
+        here = self.hosts.get(node.name)
+        return sum(self.hosts.get(q.name) == here for q in controller_nodes(self.controller, self.scenario.n))
 
     def credential(self, user: str) -> Credential | None:
         """The credential of ``user`` from this run's folder, or None when the run has no access control."""

@@ -7,7 +7,8 @@ controller (:func:`agent.factory.make_controller`: the SCDMPC agent, or the cent
 ``--agent central``) and drives it through the same interface as the process shell: a state list begins a step, each
 message is received and the protocol advanced. Wall-clock events of the run are inputs too: a
 step the agent ended on its deadline, or aborted because a neighbour's liveliness token went, is
-ended the same way at the same point. A run with modelled timing (:mod:`lab_sim.modelled`) recorded the events
+ended the same way at the same point, and so is a real-time agent's judgement of its time (whether it could solve its
+cluster alike, which its commit of the step reports: ``PlanMessage.alike_ready``). A run with modelled timing (:mod:`lab_sim.modelled`) recorded the events
 of its simulated time line instead (``P/timeline/<node>/event``): the rerun hands the controller those, in order,
 through :func:`agent.controller.activate`, as the agent process did. Steps are re-executed from step 0 (warm starts carry over),
 outputs are compared in the chosen range, and the first difference is reported with its step,
@@ -24,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.committed import CommittedAgent
 from agent.controller import Controller, activate, advances_on, end_superseded, is_new_state_list
 from agent.factory import make_controller
 from common.activation import Activation
@@ -236,6 +238,9 @@ class _Rerun:
         self.steps_run += 1
         rec = self.recorded.get(self.current)
         timed_out = rec is not None and rec.metrics is not None and rec.metrics.status == "deadline"
+        commit = next((m for k, m in rec.messages.items() if k[1] == PHASE_COMMIT), None) if rec is not None else None
+        if commit is not None and isinstance(self.ctrl, CommittedAgent):
+            self.ctrl.alike_ready = commit.alike_ready  # a real-time shell's judgement of its time, as the run's agent had it
         self.collect(self.ctrl.begin_step(msg, 0 if timed_out else None))
         self.wall_events()
         return None

@@ -6,6 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.committed import (
+    AlikeGate,
+    CommitInfo,
     CommittedAgent,
     cluster_schedule,
     clusters,
@@ -774,12 +776,58 @@ def test_a_group_is_solved_alike_only_if_its_members_hear_the_same_vehicles_and_
     states[:, 0] = [0.0, 0.5, 0.5 + r - 0.1]  # 2 hears 1 but not 0
     agent.s = CommitStep(step=2, sim_time_ns=0, deadline_ns=None, states=states, controlled=np.ones(3, bool),
                          in_range=(1,), recipients=(1,))
-    agent._turns = {0: {1: (-1, 7)}, 1: {1: (-1, 7)}}  # both followed their commands of step 1, with the same digest
-    assert not agent._alike((0, 1))
+    agent._turns = {0: {1: CommitInfo(-1, 7, True)}, 1: {1: CommitInfo(-1, 7, True)}}  # both followed their commands
+    assert not agent._alike((0, 1))  # of step 1, with the same digest
     states[2, 0] = 0.6 + r  # 2 is beyond both
     assert agent._alike((0, 1))
-    agent._turns[1][1] = (-1, 8)  # 1's references were not mine
+    agent._turns[1][1] = CommitInfo(-1, 8, True)  # 1's references were not mine
     assert not agent._alike((0, 1))
-    agent._turns[1][1] = (-1, 7)
+    agent._turns[1][1] = CommitInfo(-1, 7, False)  # 1 had no time to solve alike (a real-time agent over its budget)
+    assert not agent._alike((0, 1))
+    agent._turns[1][1] = CommitInfo(-1, 7, True)
+    assert agent._alike((0, 1))
     agent.s.command_steps = {1: 0}  # 1 follows an older command: its digest of step 1 is not known to all
     assert not agent._alike((0, 1))
+
+
+@given(st.lists(st.floats(0.0, 2.0), min_size=1, max_size=400), st.floats(0.1, 1.0), st.integers(1, 30))
+@settings(max_examples=200, deadline=None)
+def test_the_alike_gate_holds_off_after_a_slow_step_and_doubles_the_hold_off_after_each_failed_try(loads, budget, holdoff):
+    """Against a hand-written model of the rule: ready while steps keep within the budget; a step over it makes the agent
+    not ready for holdoff steps, the next failed try for twice as many, and so on; slow steps while not ready restart the
+    current hold-off."""
+    gate = AlikeGate(budget, holdoff)
+    period = 1_000_000
+    ready, hold, nxt, tries_failed = True, 0, 0, 0
+    for load in loads:
+        elapsed = int(load * period)
+        over = elapsed > budget * period
+        if over:
+            if ready:
+                nxt = holdoff * 2 ** tries_failed
+                tries_failed += 1
+            hold = nxt
+        elif hold:
+            hold -= 1
+        ready = hold == 0
+        assert gate.observe(elapsed, period) is ready
+    if all(int(load * period) <= budget * period for load in loads):
+        assert gate.ready  # never over the budget: always ready
+
+
+def test_a_cluster_with_a_member_that_has_no_time_to_solve_alike_is_led_and_decides_the_same():
+    """An agent that says in its commits that it has no time (``alike_ready`` false, a real-time shell's AlikeGate) makes
+    every cluster it is in led from the step after; without delays that changes no decision."""
+    cfg = build_config({}, ["sim.duration_s=6"])
+    led_with_0, alike_without_0 = [], []
+
+    def no_time_for_0(step, controllers):
+        controllers[0].alike_ready = False
+        for c in controllers:
+            if step >= 2 and len(c.s.cluster) > 1:
+                (led_with_0 if 0 in c.s.cluster else alike_without_0).append(c.s.alike)
+
+    slow = simulate(formation(8, 1, cfg), cfg, "scdmpc", inspect=no_time_for_0)
+    assert led_with_0 and not any(led_with_0)  # not vacuous: 0 was in clusters, none solved alike
+    assert any(alike_without_0)
+    assert np.array_equal(slow.trajectory, simulate(formation(8, 1, cfg), cfg, "scdmpc").trajectory)

@@ -55,3 +55,12 @@ def test_access_control_needs_a_credential(tmp_path):
     bad = json.dumps({"spec": _spec(tmp_path).to_dict(), "credential": {"user": "agent-0"}})
     with pytest.raises(ConfigError, match="a user and a password"):
         process_input("-", "agent-0", io.StringIO(bad))
+
+
+def test_colocated_counts_the_controller_processes_on_a_nodes_host(tmp_path):
+    cfg = build_config({}, [])
+    sc = formation(5, 1, cfg)
+    spec = RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, sc, tmp_path, hosts={"1": "a", "2": "a", "3": "b"})
+    from common.nodes import Node
+    assert [spec.colocated(Node.agent(i)) for i in range(5)] == [2, 2, 2, 1, 2]  # 0 and 4 on the lab's machine
+    assert RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, sc, tmp_path).colocated(Node.agent(3)) == 5
