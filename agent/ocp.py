@@ -170,6 +170,7 @@ class MultiVehicleOcp:
         self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
         self._call: BufferedSolver | None = None  # the solver on numpy memory, made at the first solve
         self._recent: dict[bytes, OcpResult] = {}  # the last RECENT_SOLVES results by their problem's digest (_run)
+        self.remember_solves = False  # keep them (set by a bank that several agents share: SolverBank.share)
         self.replayed_ns = 0  # the solve time of the results given again (_run)
 
     # -- construction -----------------------------------------------------------------------
@@ -479,10 +480,11 @@ class MultiVehicleOcp:
         """Solve the NLP given by (x0, p, lbw, ubw), or give the result of the same NLP solved just before: a solver
         is deterministic, so every agent that sets up the same problem gets the same result, and agents that share
         this object (in one process) need not solve it again (``replayed_ns``: the solve time such repeats stand
-        for; :meth:`agent.protocol.SolverBank.work_clock_ns` charges it)."""
+        for; :meth:`agent.protocol.SolverBank.work_clock_ns` charges it). Only where ``remember_solves``: an agent process
+        that has this object to itself never sets up the same problem twice."""
         key = hashlib.blake2b(b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in (x0, p, lbw, ubw)),
-                              digest_size=16).digest()
-        kept = self._recent.get(key)
+                              digest_size=16).digest() if self.remember_solves else b""
+        kept = self._recent.get(key) if self.remember_solves else None
         if kept is not None:
             self.replayed_ns += int(kept.solve_time_s * 1e9)
             return replace(kept, states=kept.states.copy())
@@ -500,7 +502,8 @@ class MultiVehicleOcp:
                            status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
                            solve_time_s=dt, cost=cost,
                            work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])
-        self._recent[key] = replace(result, states=states.copy())
-        while len(self._recent) > RECENT_SOLVES:
-            del self._recent[next(iter(self._recent))]
+        if self.remember_solves:
+            self._recent[key] = replace(result, states=states.copy())
+            while len(self._recent) > RECENT_SOLVES:
+                del self._recent[next(iter(self._recent))]
         return result

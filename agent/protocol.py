@@ -76,6 +76,16 @@ class SolverBank:
         self._ocps: dict[tuple[int, int, bool], MultiVehicleOcp] = {}
         self.source = SolverSource.from_config(cfg.controller)  # interpreted or compiled (agent/solvers.py)
         self.build_ns = 0  # wall time spent building solvers so far (see work_clock_ns)
+        self.shared = False  # several agents use it (one process): its OCPs give a problem solved just before again
+
+    def share(self) -> SolverBank:
+        """Mark the bank as used by several agents of one process (the in-process simulation): the members of a cluster
+        solved alike then get the one solve of their identical problem (:meth:`MultiVehicleOcp._run`); an agent process's
+        own bank never sees a problem twice, and does not look for one."""
+        self.shared = True
+        for ocp in self._ocps.values():
+            ocp.remember_solves = True
+        return self
 
     def slots(self, m: int, tube: bool = False) -> int:
         """Obstacle slots of an m-vehicle problem (the committed variant's tube OCP: its hard slots)."""
@@ -96,6 +106,7 @@ class SolverBank:
                                   descriptor=descriptor)
             if self.solve_log is not None:
                 ocp.solve_times_s = self.solve_log.setdefault(m, [])
+            ocp.remember_solves = self.shared
             self._ocps[key] = ocp
             self.build_ns += time.perf_counter_ns() - t0
         return self._ocps[key]

@@ -150,7 +150,7 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dic
     paths = scenario.paths(cfg)
     if kind == "cmpc":
         return [make_controller(kind, CENTRAL, paths, cfg, solve_log=solve_log)]
-    bank = bank or SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)  # the same problems for every agent
+    bank = (bank or SolverBank(VehicleModel(cfg.vehicle), cfg, solve_log)).share()  # the same problems for every agent
     return [make_controller(kind, Node.agent(i), paths, cfg, bank) for i in range(scenario.n)]
 
 

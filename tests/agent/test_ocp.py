@@ -47,6 +47,20 @@ def test_the_buffered_solver_gives_the_functions_solution_and_its_own_calls_stat
     assert buffered.stats()["iter_count"] != solver.stats()["iter_count"]  # ... is not the buffer's last one
 
 
+def test_a_problem_solved_just_before_is_given_again_only_where_the_ocp_remembers_its_solves():
+    """A bank shared by the agents of one process (the members of a cluster solved alike set up the same problem) gives
+    the one solve to each, and charges its time (replayed_ns); an agent process's own OCP solves every call."""
+    z0 = np.array([[0.5, 0.5, 0.0, 0.5, 0.0]])
+    refs = _line_ref(0.5, 0.5, 0.0, 0.5)[None]
+    for remember in (False, True):
+        ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0)
+        ocp.remember_solves, ocp.solve_times_s = remember, []
+        first, again = ocp.solve(z0, refs, np.ones(1)), ocp.solve(z0, refs, np.ones(1))
+        assert np.array_equal(first.states, again.states)
+        assert len(ocp.solve_times_s) == (1 if remember else 2)
+        assert (ocp.replayed_ns > 0) == remember
+
+
 def test_acceleration_limit_binds_from_standstill():
     ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0)
     z0 = np.array([[0.5, 0.5, 0.0, 0.0, 0.0]])
