@@ -483,8 +483,8 @@ class MultiVehicleOcp:
         for; :meth:`agent.protocol.SolverBank.work_clock_ns` charges it). Only where ``remember_solves``: an agent process
         that has this object to itself never sets up the same problem twice."""
         key = hashlib.blake2b(b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in (x0, p, lbw, ubw)),
-                              digest_size=16).digest() if self.remember_solves else b""
-        kept = self._recent.get(key) if self.remember_solves else None
+                              digest_size=16).digest() if self.remember_solves else None
+        kept = self._recent.get(key) if key is not None else None
         if kept is not None:
             self.replayed_ns += int(kept.solve_time_s * 1e9)
             return replace(kept, states=kept.states.copy())
@@ -502,7 +502,7 @@ class MultiVehicleOcp:
                            status=str(stats.get("return_status", "")), iterations=int(stats.get("iter_count", -1)),
                            solve_time_s=dt, cost=cost,
                            work=max(int(stats.get("iter_count", 0)), 1) * self.n_w * SOLVER_WORK_WEIGHT[self.solver_name])
-        if self.remember_solves:
+        if key is not None:
             self._recent[key] = replace(result, states=states.copy())
             while len(self._recent) > RECENT_SOLVES:
                 del self._recent[next(iter(self._recent))]

@@ -304,7 +304,6 @@ class AgentShell:
         if metrics.status != "ok":
             self._say(f"step {metrics.step}: {metrics.status}, fallback sent")
 
-
     def _alike_gate(self) -> AlikeGate:
         """Real time, committed variant: an agent on a machine with more agents than
         ``controller.committed_alike_agents_per_core`` per core (of those this process may run on) starts led."""
