@@ -281,14 +281,17 @@ class AlikeGate:
 
     budget: float  # fraction of the period (controller.committed_alike_budget)
     holdoff_steps: int  # controller.committed_alike_holdoff_steps
-    ready: bool = True
     hold: int = 0  # steps left not ready
     next_hold: int = 0  # the hold-off after the next failed try (0: none has failed yet)
+
+    @property
+    def ready(self) -> bool:
+        return self.hold == 0
 
     @classmethod
     def held(cls, budget: float, holdoff_steps: int) -> AlikeGate:
         """A gate that starts not ready, as if a try had failed at the start."""
-        return cls(budget, holdoff_steps, ready=False, hold=holdoff_steps, next_hold=holdoff_steps)
+        return cls(budget, holdoff_steps, hold=holdoff_steps, next_hold=holdoff_steps)
 
     def observe(self, elapsed_ns: int, period_ns: int) -> bool:
         """One step took ``elapsed_ns`` (state list to command) of a ``period_ns`` period: ready for the next commit?"""
@@ -298,7 +301,6 @@ class AlikeGate:
             self.hold = self.next_hold
         elif self.hold:
             self.hold -= 1
-        self.ready = self.hold == 0
         return self.ready
 
 
