@@ -117,8 +117,9 @@ class ControllerConfig:
                                             "committed_alike_budget stays led before it tries solving alike again (the first "
                                             "time; doubled with each failed try)", lo=1, hi=100_000)
     committed_alike_agents_per_core: float = _f(2.0, "1", "committed, real-time clock: an agent whose machine runs more "
-                                                "agents than this per core starts led (the first steps are the heaviest) and "
-                                                "tries solving alike after committed_alike_holdoff_steps", lo=0.0, hi=1000.0)
+                                                "agents than this per core, times lab.time_scale, starts led (the first steps "
+                                                "are the heaviest) and tries solving alike after committed_alike_holdoff_steps",
+                                                lo=0.0, hi=1000.0)
     committed_wait_depth: int = _f(0, "clusters", "committed: 0: a cluster waits for the new plans of the conflicting "
                                    "clusters with a smaller leader (chains grow with the fleet); D > 0: clusters wait in "
                                    "the order of their colours in the graph of conflicting clusters, no chain is longer "

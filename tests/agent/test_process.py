@@ -54,6 +54,7 @@ def test_a_real_time_agent_on_a_crowded_machine_starts_led_and_one_with_room_sol
     assert not crowded.ready and crowded.hold == crowded.holdoff_steps
     assert _realtime_shell(tmp_path, 4)._alike_gate().ready  # 2 a core
     assert _realtime_shell(tmp_path, 8, ["controller.committed_alike_agents_per_core=4"])._alike_gate().ready
+    assert _realtime_shell(tmp_path, 8, ["lab.time_scale=2"])._alike_gate().ready  # twice the wall time a step
 
 
 def test_a_slow_real_time_step_makes_the_next_commits_say_the_agent_has_no_time_to_solve_alike(tmp_path):
