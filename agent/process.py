@@ -305,15 +305,11 @@ class AgentShell:
             self._say(f"step {metrics.step}: {metrics.status}, fallback sent")
 
     def _alike_gate(self) -> AlikeGate:
-        """Real time, committed variant: an agent on a machine with more agents than
-        ``controller.committed_alike_agents_per_core`` per core (of those this process may run on), times the time scale
-        (a slower clock gives each step more wall time), starts led."""
+        """Real time, committed variant: an agent on a crowded machine starts led (:meth:`RunSpec.crowded`)."""
         cc = self.cfg.controller
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        agents = self.spec.colocated(self.node)
-        if agents > cc.committed_alike_agents_per_core * cores * self.cfg.lab.time_scale:
-            self._say(f"{agents} agents on {cores} cores: my cluster is led, not solved alike, for the first "
-                      f"{cc.committed_alike_holdoff_steps} steps (controller.committed_alike_agents_per_core)")
+        if self.spec.crowded(self.node):
+            self._say(f"{self.spec.colocated(self.node)} agents on this machine: my cluster is led, not solved alike, for "
+                      f"the first {cc.committed_alike_holdoff_steps} steps (controller.committed_alike_agents_per_core)")
             return AlikeGate.held(cc.committed_alike_budget, cc.committed_alike_holdoff_steps)
         return AlikeGate(cc.committed_alike_budget, cc.committed_alike_holdoff_steps)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -79,6 +80,14 @@ class RunSpec:
         """How many controller processes of this run (``node`` included) run on ``node``'s host."""
         here = self.hosts.get(node.name)
         return sum(self.hosts.get(q.name) == here for q in controller_nodes(self.controller, self.scenario.n))
+
+    def crowded(self, node: Node) -> bool:
+        """Whether ``node``'s machine (this one: the caller runs there) runs more controller processes than
+        ``controller.committed_alike_agents_per_core`` per core this process may use, times the time scale (a slower
+        clock gives each step more wall time): there a real-time agent starts with its clusters led
+        (:class:`agent.committed.AlikeGate`)."""
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return self.colocated(node) > self.cfg.controller.committed_alike_agents_per_core * cores * self.cfg.lab.time_scale
 
     def credential(self, user: str) -> Credential | None:
         """The credential of ``user`` from this run's folder, or None when the run has no access control."""

@@ -353,6 +353,16 @@ class Fleet:
             self.say(f"the agent host's agents did not all report: {', '.join(sorted(self.unadopted))}")
         self.adopt()
 
+    def _say_alike_start(self) -> None:
+        """Real time, committed variant: say if the agents on this machine start with their clusters led, as each of
+        them decides (:func:`agent.committed.alike_starts_held`; their logs say so too)."""
+        spec = self.spec
+        local = [n for n in controller_nodes(spec.controller, spec.scenario.n) if n.name not in spec.hosts]
+        if spec.controller == "scdmpc" and spec.cfg.lab.clock == "realtime" and local and spec.crowded(local[0]):
+            self.say(f"{len(local)} agents on this machine: their clusters are led, not solved by every member, for the "
+                     f"first {spec.cfg.controller.committed_alike_holdoff_steps} steps "
+                     f"(controller.committed_alike_agents_per_core, docs/controller.md item 3)")
+
     def run(self, timeout_s: float, progress: Progress, kills: list[tuple[int, int]], on_started: Any = None) -> None:
         """Bring the fleet up (lab, then agents, each waited for by liveliness), start it, watch it to the end."""
         spec, keys = self.spec, self.keys
@@ -370,6 +380,7 @@ class Fleet:
             self.wait_alive(session, tokens, spec.cfg.lab.ready_timeout_s, "agents", startup=True)
             self.startup_s["agents"] = round(time.monotonic() - t0, 2)
             self.say(f"{len(names)} agent process(es) up after {self.startup_s['agents']:.1f} s; starting")
+            self._say_alike_start()
             if on_started is not None:
                 on_started(self)
 

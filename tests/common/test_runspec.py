@@ -64,3 +64,20 @@ def test_colocated_counts_the_controller_processes_on_a_nodes_host(tmp_path):
     from common.nodes import Node
     assert [spec.colocated(Node.agent(i)) for i in range(5)] == [2, 2, 2, 1, 2]  # 0 and 4 on the lab's machine
     assert RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, sc, tmp_path).colocated(Node.agent(3)) == 5
+
+
+def test_a_machine_is_crowded_with_more_agents_per_core_than_the_setting_times_the_time_scale(tmp_path, monkeypatch):
+    import os
+
+    from common.nodes import Node
+    monkeypatch.setattr(os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
+    cfg = build_config({}, [])
+    sc = formation(8, 1, cfg)
+    here = RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, sc, tmp_path)
+    assert here.crowded(Node.agent(0))  # 8 agents on 2 cores: 4 a core, more than 2
+    spread = RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", cfg, sc, tmp_path, hosts={str(i): f"h{i % 2}" for i in range(6)})
+    assert not spread.crowded(Node.agent(0)) and not spread.crowded(Node.agent(6))  # 3 on h0, 2 on the lab's machine
+    tight = build_config({}, ["controller.committed_alike_agents_per_core=1"])
+    assert RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", tight, sc, tmp_path, hosts=spread.hosts).crowded(Node.agent(0))
+    slow = build_config({}, ["lab.time_scale=2"])
+    assert not RunSpec("r1", "tcp/10.0.0.1:7447", "scdmpc", slow, sc, tmp_path).crowded(Node.agent(0))
