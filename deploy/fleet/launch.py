@@ -355,7 +355,7 @@ class Fleet:
 
     def _say_alike_start(self) -> None:
         """Real time, committed variant: say if the agents on this machine start with their clusters led, as each of
-        them decides (:func:`agent.committed.alike_starts_held`; their logs say so too)."""
+        them decides (:meth:`common.runspec.RunSpec.crowded`; their logs say so too)."""
         spec = self.spec
         local = [n for n in controller_nodes(spec.controller, spec.scenario.n) if n.name not in spec.hosts]
         if spec.controller == "scdmpc" and spec.cfg.lab.clock == "realtime" and local and spec.crowded(local[0]):
