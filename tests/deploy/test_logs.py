@@ -108,6 +108,26 @@ def test_rerun_of_a_real_time_run(realtime_run):
         assert result.steps_compared > 10
 
 
+def test_rerun_of_a_real_time_run_whose_agents_judged_they_had_no_time_to_solve_alike(tmp_path_factory):
+    """A budget no step keeps (5 % of the period) and a short hold-off: every agent's commits say no time, then yes
+    again for a try, and so on (agent.committed.AlikeGate); the rerun takes each step's answer from the recorded commit
+    and reproduces every agent."""
+    from common.messages import PHASE_COMMIT, PlanMessage
+
+    out, summary = _fleet_run(tmp_path_factory, "rt_gate", 3, 2, ["lab.clock=realtime", "sim.duration_s=4",
+                                                                  "controller.committed_alike_budget=0.05",
+                                                                  "controller.committed_alike_holdoff_steps=2"])
+    assert summary["collisions"] == 0
+    _, msgs = read_log(out / "run.mcap")
+    ready = {m.message.alike_ready for m in msgs if isinstance(m.message, PlanMessage) and m.message.phase == PHASE_COMMIT}
+    assert ready == {True, False}  # not vacuous: the answers changed during the run
+    log = open_run_log(out / "run.mcap")
+    for agent in range(3):
+        result = rerun(log, Node.agent(agent))
+        assert result.divergence is None, result.divergence
+        assert result.steps_compared > 10
+
+
 def test_rerun_reproduces_agents_that_asked_for_lost_commits_again(tmp_path_factory):
     """30 % loss on the Ethernet: lost commits are asked for again and answered (both in the log); the rerun feeds
     an agent the answers it got, leaves out the requests and answers it sent, and reproduces every agent."""
