@@ -81,8 +81,10 @@ from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
 from common.geometry import min_distances_between_samples
 from common.messages import (
+    PHASE_ASK_PLANS,
     PHASE_CLUSTER,
     PHASE_COMMIT,
+    PHASE_PLANS_RESENT,
     PHASE_RESEND,
     PHASE_RESENT,
     AgentMetrics,
@@ -327,6 +329,9 @@ class CommitStep:
     parked: tuple[int, ...] = ()  # vehicles at rest at their goals: they keep standing, the others plan around them
     inbox: dict[int, PlanMessage] = field(default_factory=dict)  # this step's commits by sender
     plans_msg: PlanMessage | None = None  # member: the leader's plans for the cluster
+    asked_plans: bool = False  # member: I asked my leader for its plans (PHASE_ASK_PLANS)
+    cluster_msg: PlanMessage | None = None  # leader: the plans I sent my members (answered again when asked for)
+    plans_answered: set[int] = field(default_factory=set)  # leader: the members whose request I answered
     turns_until: int = -1  # my conflict component takes turns up to this step (the largest its commits report)
     moving: bool | None = None  # taking turns: whether I re-plan in this step (None: not taking turns)
     alike: bool = False  # every member of my cluster solves its OCP alike: nobody waits for a leader's plans
@@ -393,13 +398,16 @@ class CommittedAgent(SingleVehicleAgent):
             return []
         if msg.phase == PHASE_RESEND:
             return self._resend(msg)
-        if msg.phase not in (PHASE_COMMIT, PHASE_CLUSTER, PHASE_RESENT):
+        if msg.phase == PHASE_ASK_PLANS:
+            return self._resend_plans(msg)
+        plans_phase = msg.phase in (PHASE_CLUSTER, PHASE_PLANS_RESENT)
+        if msg.phase not in (PHASE_COMMIT, PHASE_RESENT) and not plans_phase:
             return []
-        if s is not None and (msg.step < s.step - self.n_p or (msg.step < s.step and msg.phase == PHASE_CLUSTER)):
+        if s is not None and (msg.step < s.step - self.n_p or (msg.step < s.step and plans_phase)):
             return []  # too old (an earlier step's commit can still be the plan a vehicle follows)
         if s is None or msg.step > s.step:
             self._early.setdefault(msg.step, []).append(msg)
-        if msg.phase == PHASE_CLUSTER:
+        if plans_phase:
             if s is not None and msg.step == s.step and self.id in msg.vehicle_ids.tolist() \
                     and len(msg.plans) == len(msg.vehicle_ids):
                 s.plans_msg = msg
@@ -424,7 +432,7 @@ class CommittedAgent(SingleVehicleAgent):
         if s.deadline_ns is not None and now_ns is not None and now_ns >= s.deadline_ns:
             return self._hold("deadline", deadline_missed=True)
         if self._waiting_for():
-            return []
+            return self._ask_plans()
         t0 = self.solvers.work_clock_ns()
         if self.id not in s.committed or s.void:
             out = self._hold("hold void")
@@ -502,6 +510,36 @@ class CommittedAgent(SingleVehicleAgent):
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
                              plans=plan[None].copy(), final=True, turns_until=info.turns_until,
                              refs_digest=info.refs_digest, alike_ready=info.alike_ready)
+        return [answer] * self.cfg.controller.committed_resend_copies
+
+    def _ask_plans(self) -> list[PlanMessage]:
+        """Member of a led cluster waiting for nothing but its leader's plans: once the leader's commit of this step is
+        here (it leaves with the plans, so they were lost in every copy, or are about to come), ask the leader for
+        them (``PHASE_ASK_PLANS``, to it alone, in ``controller.committed_resend_copies`` copies), once a step; a lost
+        cluster message then costs one Ethernet round trip, not the wait until the deadline and the turns after it."""
+        s = self.s
+        if s.leader == self.id or s.alike or s.asked_plans or s.missing or s.plans_msg is not None \
+                or s.leader not in s.inbox or not self.cfg.controller.committed_ask_plans:
+            return []
+        s.asked_plans = True
+        ask = PlanMessage(sender=self.id, step=s.step, outer=0, round=0, phase=PHASE_ASK_PLANS,
+                          vehicle_ids=np.array(sorted((self.id, s.leader)), dtype=np.int64),
+                          plans=np.zeros((0, self.n_p + 1, 5)), final=True)
+        return [ask] * self.cfg.controller.committed_resend_copies
+
+    def _resend_plans(self, msg: PlanMessage) -> list[PlanMessage]:
+        """Answer a member's request for my plans of this step (``PHASE_PLANS_RESENT``: the plans of that member and
+        mine, as I sent them, to it alone, in copies), once per member; not after my step is over."""
+        s = self.s
+        sent = s.cluster_msg if s is not None and s.step == msg.step else None
+        members = sent.vehicle_ids.tolist() if sent is not None else []
+        pick = sorted((self.id, msg.sender))
+        if msg.sender not in members or msg.vehicle_ids.tolist() != pick or msg.sender in s.plans_answered:
+            return []
+        s.plans_answered.add(msg.sender)
+        answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=sent.round, phase=PHASE_PLANS_RESENT,
+                             vehicle_ids=np.array(pick, dtype=np.int64), plans=sent.plans[[members.index(q) for q in pick]],
+                             final=True, infeasible=sent.infeasible)
         return [answer] * self.cfg.controller.committed_resend_copies
 
     def _waiting_for(self) -> tuple[int, ...]:
@@ -859,6 +897,7 @@ class CommittedAgent(SingleVehicleAgent):
         ``controller.committed_copies`` copies."""
         msg = PlanMessage(sender=self.id, step=self.s.step, outer=0, round=depth, phase=PHASE_CLUSTER,
                           vehicle_ids=np.array(members, dtype=np.int64), plans=plans.copy(), final=True, infeasible=held)
+        self.s.cluster_msg = msg
         return [msg] * self.cfg.controller.committed_copies
 
     def _decide(self, plan: np.ndarray, status: str, held: bool, depth: int,

@@ -130,6 +130,9 @@ class ControllerConfig:
                                "costs nothing while another arrives)", lo=1, hi=5)
     committed_resend_copies: int = _f(4, "1", "committed: every request for a lost commit and every answer to it is sent "
                                       "this many times (they are rare, and both must arrive)", lo=1, hi=8)
+    committed_ask_plans: bool = _f(True, "-", "committed: a member of a led cluster that gets its leader's commit of the "
+                                   "step and not its plans (lost in every copy) asks the leader for them, in "
+                                   "committed_resend_copies copies, instead of waiting until the deadline")
     committed_slots: int = _f(6, "1", "committed: the nearest conflicting vehicles' plans are hard constraints of the OCP "
                               "(every plan is verified against all of them afterwards)", lo=1, hi=16)
     committed_arrival_m: float = _f(0.6, "m", "committed: a vehicle this close to its goal along its path is arriving ...",

@@ -20,7 +20,11 @@ PHASE_CLUSTER = 4  # committed variant: a cluster leader's plans (aligned with v
 PHASE_COMMIT = 3  # committed variant: the plan the sender applies this step (plans[0]); round: its depth in the priority order
 PHASE_RESEND = 5  # committed variant: the sender did not get the other vehicle of vehicle_ids' commit of ``step``; no plans
 PHASE_RESENT = 6  # committed variant: a commit of ``step`` sent again, to the agent that asked for it (PHASE_RESEND)
-RESEND_PHASES = (PHASE_RESEND, PHASE_RESENT)  # a request for a lost commit and its answer: not part of a step's rounds
+PHASE_ASK_PLANS = 7  # committed variant: the sender, a member, got its leader's (the other of vehicle_ids) commit of ``step`` and not its plans
+PHASE_PLANS_RESENT = 8  # committed variant: a leader's plans of ``step`` sent again to a member that asked (PHASE_ASK_PLANS):
+#   vehicle_ids the leader and that member, plans theirs (aligned)
+# requests for lost messages and their answers: not part of a step's rounds
+RESEND_PHASES = (PHASE_RESEND, PHASE_RESENT, PHASE_ASK_PLANS, PHASE_PLANS_RESENT)
 
 
 def _all_controlled() -> np.ndarray:
@@ -69,8 +73,8 @@ class PlanMessage:
 
     vehicle_ids: V_sender (sorted); the message is for every agent of it but the sender.
     plans: (M, N_p + 1, 5) predicted states (empty in the decision phase, the sender's own plan only
-    in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT, PHASE_COMMIT, PHASE_CLUSTER, PHASE_RESEND
-    or PHASE_RESENT; final: the
+    in a commit); phase: PHASE_SYNC, PHASE_DECISION, PHASE_ABORT, PHASE_COMMIT, PHASE_CLUSTER, PHASE_RESEND,
+    PHASE_RESENT, PHASE_ASK_PLANS or PHASE_PLANS_RESENT; final: the
     sender stopped this phase, these values stay; consistent: the sender's own vehicle's copies
     agreed within tolerance in the previous round; infeasible: decision phase, the OR of the
     infeasibility flags the sender has seen (committed variant: the plan is a kept committed one).

@@ -469,13 +469,13 @@ def test_a_colour_class_never_holds_two_conflicting_vehicles(adj):
     assert max(colour.values(), default=0) <= max((len(v) for v in adj.values()), default=0)  # at most degree + 1
 
 
-def _statuses(monkeypatch, drop: tuple | None, alike_max: int) -> tuple[dict, dict[int, set[str]], object, list]:
+def _statuses(monkeypatch, drop: tuple | None, alike_max: int, *overrides: str) -> tuple[dict, dict[int, set[str]], object, list]:
     """Crossing 4 on the simulated time line (5 ms links, a compute node 5 times as fast as this machine, so
     that no solve misses a deadline by itself); ``drop`` = (kind, step, phase, receiver): that one message
     is lost (every copy of it); ``alike_max``: ``controller.committed_alike_max``. Returns the summary, the statuses
-    of every step, the dropped message and the commits sent again to the receiver (answers to its requests)."""
+    of every step, the dropped message and the commits and plans sent again to the receiver (answers to its requests)."""
     from common import codec
-    from common.messages import PHASE_RESENT, PlanMessage
+    from common.messages import PHASE_PLANS_RESENT, PHASE_RESENT, PlanMessage
     from lab_sim.core import CommandDelivery, Dropped, PlanDelivery, Relay, StateDelivery
 
     dropped = {}
@@ -485,7 +485,8 @@ def _statuses(monkeypatch, drop: tuple | None, alike_max: int) -> tuple[dict, di
         real = Relay._send
 
         def send(self, c, link, src, dst, payload, sent_ns, now_ns, cause, **extra):
-            if c is PlanDelivery and dst == Node.agent(receiver) and codec.decode(payload).phase == PHASE_RESENT:
+            if c is PlanDelivery and dst == Node.agent(receiver) and codec.decode(payload).phase in (PHASE_RESENT,
+                                                                                                   PHASE_PLANS_RESENT):
                 dropped.setdefault("resent", []).append(codec.decode(payload))
             if c is cls and dst == Node.agent(receiver) and dropped.get("payload", payload) == payload:
                 msg = codec.decode(payload)
@@ -497,37 +498,46 @@ def _statuses(monkeypatch, drop: tuple | None, alike_max: int) -> tuple[dict, di
         monkeypatch.setattr(Relay, "_send", send)
     seen: dict[int, set[str]] = {}
     cfg = build_config({}, ["sim.duration_s=12", "network.eth.delay_ms=5", "network.wifi.delay_ms=5",
-                            "sim.compute_per_work_us=1", f"controller.committed_alike_max={alike_max}"])
+                            "sim.compute_per_work_us=1", f"controller.committed_alike_max={alike_max}", *overrides])
     summary = simulate(family_scenario("crossing", 4, 1, cfg), cfg, "scdmpc",
                        inspect=lambda k, cs: seen.__setitem__(k, {c.result.metrics.status for c in cs if c.result})).summary
     return summary, seen, dropped.get("msg"), dropped.get("resent", [])
 
 
 # clusters solved alike (the default) and led (their leader sends the plans, which can be lost)
-@pytest.mark.parametrize("drop, alike_max", [(("state", 0, None, 1), 12), (("state", 8, None, 0), 12),
-                                             (("command", 8, None, 2), 12), (("plan", 8, 3, 2), 12),
-                                             (("state", 8, None, 0), 0), (("plan", 8, 4, 1), 0), (("plan", 8, 3, 2), 0)],
+@pytest.mark.parametrize("drop, alike_max, ask", [(("state", 0, None, 1), 12, True), (("state", 8, None, 0), 12, True),
+                                                  (("command", 8, None, 2), 12, True), (("plan", 8, 3, 2), 12, True),
+                                                  (("state", 8, None, 0), 0, True), (("plan", 8, 4, 1), 0, True),
+                                                  (("plan", 8, 4, 1), 0, False), (("plan", 8, 3, 2), 0, True)],
                          ids=["state list of step 0", "state list", "command", "commit", "state list, led",
-                              "leader's plans, led", "commit, led"])
-def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop, alike_max):
-    from common.messages import PHASE_COMMIT
+                              "leader's plans, led", "leader's plans, led, not asked for", "commit, led"])
+def test_losing_any_single_message_costs_at_most_the_step_it_belongs_to(monkeypatch, drop, alike_max, ask):
+    from common.messages import PHASE_CLUSTER, PHASE_COMMIT
 
-    _, base, _, _ = _statuses(monkeypatch, None, alike_max)
-    summary, seen, msg, resent = _statuses(monkeypatch, drop, alike_max)
+    extra = f"controller.committed_ask_plans={str(ask).lower()}"
+    _, base, _, _ = _statuses(monkeypatch, None, alike_max, extra)
+    summary, seen, msg, resent = _statuses(monkeypatch, drop, alike_max, extra)
     assert msg is not None  # the message existed and was dropped
-    commit = getattr(msg, "phase", None) == PHASE_COMMIT
-    k = msg.step + (1 if commit else 0)  # a commit is used in the next step
+    phase = getattr(msg, "phase", None)
+    k = msg.step + (1 if phase == PHASE_COMMIT else 0)  # a commit is used in the next step
     # a message waited for in vain ends in "deadline" in its step (and lets the component take turns for a
     # while); later steps differ from the run without the loss (the trajectories part), but nobody waits in
-    # vain again. A lost commit is asked for again and costs nothing
+    # vain again. A lost commit, and a lost cluster message, is asked for again and costs nothing
     bad = {"deadline", "hold void"}
     hit = {step for step, st in seen.items() if st & bad} - {step for step, st in base.items() if st & bad}
     assert hit <= {k}, (hit, k)
-    if commit:  # not vacuous: the receiver asked for the commit, got it again and did not wait in vain
+    if phase == PHASE_COMMIT:  # not vacuous: the receiver asked for the commit, got it again and did not wait in vain
         assert [m.step for m in resent] == [msg.step] * CFG.controller.committed_resend_copies and hit == set()
         assert np.array_equal(resent[0].plans, msg.plans)
+    elif phase == PHASE_CLUSTER and ask:  # the receiver asked for its plans once its leader's commit came, got its own
+        # and its leader's (as sent) and did not wait in vain
+        receiver, ids = drop[3], msg.vehicle_ids.tolist()
+        assert [m.step for m in resent] == [msg.step] * CFG.controller.committed_resend_copies and hit == set()
+        pick = sorted((msg.sender, receiver))
+        assert resent[0].vehicle_ids.tolist() == pick
+        assert np.array_equal(resent[0].plans, msg.plans[[ids.index(q) for q in pick]])
     elif drop[0] == "plan":  # not vacuous: the receiver did wait for it in vain
-        assert hit == {k}
+        assert hit == {k} and resent == []
     assert summary["reached_formation"] and summary["collisions"] == 0
 
 
