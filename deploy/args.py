@@ -69,11 +69,15 @@ def positive_int(text: str) -> int:
     return value
 
 
-def integer(text: str) -> int:
+def seed_number(text: str) -> int:
+    """A random seed: a non-negative integer (numpy's generators take no negative one)."""
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
 
 
 def seconds(text: str) -> float:

@@ -24,9 +24,9 @@ from deploy.args import (
     EXIT_NOT_REACHED,
     EXIT_OK,
     OneLineParser,
-    integer,
     positive_int,
     seconds,
+    seed_number,
     sigterm_as_interrupt,
 )
 from deploy.progress import Progress
@@ -40,7 +40,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="distributed SCDMPC or the centralized CMPC baseline (default: scdmpc)")
     p.add_argument("--vehicles", type=positive_int, default=None,
                    help="number of vehicles of the random formation (default 4; with --scenario: must match the file)")
-    p.add_argument("--seed", type=integer, default=1, help="seed of the random start poses (default 1)")
+    p.add_argument("--seed", type=seed_number, default=1, help="seed of the random start poses (default 1)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file instead of the random formation")
     p.add_argument("--scenario-family", default=None, choices=tuple(GENERATORS), metavar="FAMILY",
                    help=f"a seeded scenario family instead of the formation: {', '.join(GENERATORS)} "
@@ -224,7 +224,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def _add_scenario_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=positive_int, default=None, help="number of vehicles (default 4)")
-    p.add_argument("--seed", type=integer, default=1, help="seed (default 1)")
+    p.add_argument("--seed", type=seed_number, default=1, help="seed (default 1)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
     p.add_argument("--scenario-family", default=None, choices=tuple(GENERATORS), metavar="FAMILY",
                    help=f"one of {', '.join(GENERATORS)} (default: the formation)")

@@ -71,6 +71,8 @@ def test_bad_scenario_files_exit_2_with_one_line_and_write_nothing(tmp_path, cap
     ["sim", "--set", "nosuch.key=1"],
     ["sim", "--config", "/nonexistent/c.toml"],
     ["sim", "--vehicles", "40"],
+    ["sim", "--seed", "-1"],  # crashed in numpy's generator before
+    ["launch", "--seed", "x"],
 ])
 def test_bad_options_exit_2_with_one_line(tmp_path, capsys, argv):
     out = tmp_path / "out"
