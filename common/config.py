@@ -432,10 +432,11 @@ def _coerce(section: str, f: dataclasses.Field, value: Any) -> Any:
             raise ConfigError(f"{where}: expected two positive numbers [width, height], got {list(value)}")
         return value
     lo, hi = meta.get("lo"), meta.get("hi")
+    unit = "" if meta["unit"] in ("1", "-") else f" {meta['unit']}"  # a count or a ratio has no unit to name
     if lo is not None and value < lo:
-        raise ConfigError(f"{where}: expected a value >= {lo} {meta['unit']}, got {value}")
+        raise ConfigError(f"{where}: expected a value >= {lo}{unit}, got {value}")
     if hi is not None and value > hi:
-        raise ConfigError(f"{where}: expected a value <= {hi} {meta['unit']}, got {value}")
+        raise ConfigError(f"{where}: expected a value <= {hi}{unit}, got {value}")
     return value
 
 
