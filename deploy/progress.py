@@ -20,7 +20,7 @@ class Progress:
             return
         elapsed = time.monotonic() - self.t0
         if self.tty:
-            sys.stderr.write(f"\r{self.label}: {self.unit} {done}/{total}  {elapsed:5.1f} s{note}   ")
+            sys.stderr.write(f"\r{self.label}: {self.unit} {done}/{total}  {elapsed:5.1f} s{note}\x1b[K")  # erase the rest
             sys.stderr.flush()
         else:
             decile = int(10 * done / max(total, 1))

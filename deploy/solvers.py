@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -91,20 +91,39 @@ def build(cfg: Config, problems: list[Problem], jobs: int, show: bool) -> BuildR
     t0 = time.monotonic()
     progress = Progress("build-solvers", show, unit="solver")
     progress(0, len(todo))
-    with ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo)))) as pool:
-        futures = [pool.submit(_compile, cfg.to_dict(), p) for p in todo]
-        for done, future in enumerate(as_completed(futures), 1):
-            try:
-                (m, k, _), seconds = future.result()
-            except Exception as exc:  # a compiler error: that solver stays interpreted, the others go on
-                report.failed += 1
-                print(f"solvers: a compilation failed ({str(exc).strip().splitlines()[-1][:160]})", file=sys.stderr)
-                continue
-            report.built += 1
-            progress(done, len(todo), f"  (last: {m} vehicles, {k} slots, {seconds:.0f} s)")
+    workers = max(1, min(jobs, len(todo)))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        queue, pending, done, last = list(todo), {}, 0, ""
+        while queue or pending:
+            while queue and len(pending) < workers:  # as many in flight as compile: the display names them
+                problem = queue.pop(0)
+                pending[pool.submit(_compile, cfg.to_dict(), problem)] = problem
+            # a large solver compiles for minutes: the display ticks every second meanwhile
+            finished, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            for future in finished:
+                del pending[future]
+                done += 1
+                last = _finished(future, report) or last
+            progress(done, len(todo), f"  compiling {_names(pending.values()) or '-'}{last}")
     progress.close()
     report.seconds = time.monotonic() - t0
     return report
+
+
+def _finished(future: Future, report: BuildReport) -> str:
+    """Count one finished compilation; the progress note about it (a failure is said in a line of its own)."""
+    try:
+        (m, k, _), seconds = future.result()
+    except Exception as exc:  # a compiler error: that solver stays interpreted, the others go on
+        report.failed += 1
+        print(f"solvers: a compilation failed ({str(exc).strip().splitlines()[-1][:160]})", file=sys.stderr)
+        return ""
+    report.built += 1
+    return f"; last: {m} vehicles, {k} slots, {seconds:.0f} s"
+
+
+def _names(problems: Any) -> str:
+    return ", ".join(f"{m} vehicles/{k} slots" for m, k, _ in problems)
 
 
 def prepare_solvers(cfg: Config, controller: str, n_vehicles: int, quiet: bool) -> None:
