@@ -491,11 +491,14 @@ class CommittedAgent(SingleVehicleAgent):
         until the deadline. (A late commit comes anyway; its sender has nothing to answer before it commits.) The
         commit of an older command that a vehicle still follows is not asked for: it is waited for."""
         s = self.s
-        ask = [q for q in s.missing if s.command_step(q) == s.step - 1]
-        return [PlanMessage(sender=self.id, step=s.step - 1, outer=0, round=0, phase=PHASE_RESEND,
-                            vehicle_ids=np.array(sorted((self.id, q)), dtype=np.int64),
-                            plans=np.zeros((0, self.n_p + 1, 5)), final=True)
-                for q in ask for _ in range(self.cfg.controller.committed_resend_copies)]
+        return [m for q in s.missing if s.command_step(q) == s.step - 1 for m in self._ask(PHASE_RESEND, s.step - 1, q)]
+
+    def _ask(self, phase: int, step: int, other: int) -> list[PlanMessage]:
+        """A request (no plans) of ``phase`` about ``step`` to ``other`` alone, in ``committed_resend_copies`` copies."""
+        ask = PlanMessage(sender=self.id, step=step, outer=0, round=0, phase=phase,
+                          vehicle_ids=np.array(sorted((self.id, other)), dtype=np.int64),
+                          plans=np.zeros((0, self.n_p + 1, 5)), final=True)
+        return [ask] * self.cfg.controller.committed_resend_copies
 
     def _resend(self, msg: PlanMessage) -> list[PlanMessage]:
         """Answer a request for my commit of ``msg.step`` (``PHASE_RESENT``, to the requester, in copies): once per
@@ -522,10 +525,7 @@ class CommittedAgent(SingleVehicleAgent):
                 or s.leader not in s.inbox or not self.cfg.controller.committed_ask_plans:
             return []
         s.asked_plans = True
-        ask = PlanMessage(sender=self.id, step=s.step, outer=0, round=0, phase=PHASE_ASK_PLANS,
-                          vehicle_ids=np.array(sorted((self.id, s.leader)), dtype=np.int64),
-                          plans=np.zeros((0, self.n_p + 1, 5)), final=True)
-        return [ask] * self.cfg.controller.committed_resend_copies
+        return self._ask(PHASE_ASK_PLANS, s.step, s.leader)
 
     def _resend_plans(self, msg: PlanMessage) -> list[PlanMessage]:
         """Answer a member's request for my plans of this step (``PHASE_PLANS_RESENT``: the plans of that member and
