@@ -12,6 +12,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,11 @@ def build(cfg: Config, problems: list[Problem], jobs: int, show: bool) -> BuildR
         while queue or pending:
             while queue and len(pending) < workers:  # as many in flight as compile: the display names them
                 problem = queue.pop(0)
-                pending[pool.submit(_compile, cfg.to_dict(), problem)] = problem
+                try:
+                    pending[pool.submit(_compile, cfg.to_dict(), problem)] = problem
+                except BrokenProcessPool:  # a worker died (its failure is counted): the rest stay interpreted
+                    report.failed += 1 + len(queue)
+                    queue.clear()
             # a large solver compiles for minutes: the display ticks every second meanwhile
             finished, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
             for future in finished:

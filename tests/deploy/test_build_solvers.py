@@ -37,3 +37,20 @@ def test_the_progress_ticks_while_a_solver_compiles_and_names_it(monkeypatch):
     assert len({re.search(r"(\d+\.\d) s", x).group(1) for x in ticks}) >= 2  # ... with the elapsed time moving
     assert not any("2 vehicles" in x for x in ticks)  # one job: the other one waits, and is not named
     assert any("solver 2/2" in x for x in lines)
+
+
+def _dying_compile(cfg_dict: dict, problem: tuple) -> tuple[tuple, float]:
+    import os
+
+    os._exit(3)  # the worker process dies (killed, out of memory)
+
+
+def test_a_worker_that_dies_leaves_every_solver_not_built_counted_as_failed_and_stops_nothing_else(monkeypatch, capsys):
+    problems = [(3, 0, True), (2, 0, True), (1, 0, True)]
+    monkeypatch.setattr(solvers, "missing", lambda cfg, ps: list(ps))
+    monkeypatch.setattr(solvers, "_compile", _dying_compile)
+    monkeypatch.setattr("agent.solvers.compiler_id", lambda: "gcc test")
+    report = solvers.build(build_config({}, []), problems, jobs=1, show=False)
+    assert (report.built, report.failed) == (0, 3)
+    assert "3 failed (interpreted)" in report.line(solvers.Path("/cache"))
+    assert "a compilation failed" in capsys.readouterr().err
