@@ -16,8 +16,9 @@ of the OCP (DESIGN.md §7)::
     input u = [speed_mps, steering_rad]                       shape (2,)
     z+ = [pose after holding u for dt, u]
 
-The same :func:`pose_rhs` expression serves numpy and casadi, so the controller's prediction and
-the plant cannot drift apart.
+The plant integrates :func:`pose_rhs` with classical RK4 steps (numpy); the OCPs' casadi step is the
+same RK4 written in closed form (:meth:`VehicleModel.casadi_step`, tested against the numpy one), so
+the controller's prediction and the plant cannot drift apart.
 """
 
 from __future__ import annotations
@@ -145,16 +146,27 @@ class VehicleModel:
         return out
 
     def casadi_step(self, dt_s: float, substeps: int = 1) -> Any:
-        """casadi Function F(z[5], u[2]) -> z+[5], the discrete model the OCPs use."""
+        """casadi Function F(z[5], u[2]) -> z+[5], the discrete model the OCPs use: the RK4 steps of :meth:`rk4_pose`
+        in closed form. With the input held the yaw rate w is the same in every stage, so stages 2 and 3 are alike,
+        and cos a + 4 cos(a + t/2) + cos(a + t) = (4 + 2 cos t/2) cos(a + t/2) with t = h w. A step of length h is
+        then ``x+ = x + s cos(psi + phi)``, ``y+ = y + s sin(psi + phi)``, ``psi+ = psi + h w`` with
+        ``s = h v (4 + 2 cos(h w / 2)) / 6`` and ``phi = beta + h w / 2``, functions of the input alone: equal to
+        the stage-by-stage RK4 up to rounding, and a fifth of its expression (the OCP's Hessian of the Lagrangian
+        and Jacobian are evaluated every solver iteration)."""
         import casadi as ca
 
         z = ca.SX.sym("z", STATE_DIM)
         u = ca.SX.sym("u", INPUT_DIM)
-        pose = z[:3]
+        p = self.params
         h = dt_s / substeps
+        beta = ca.atan(p.rear_axle_to_cg_m / p.wheelbase_m * ca.tan(u[1]))
+        turn = h * u[0] * ca.cos(beta) * ca.tan(u[1]) / p.wheelbase_m  # the yaw change of one step
+        length = h * u[0] * (4 + 2 * ca.cos(turn / 2)) / 6
+        phi = beta + turn / 2
+        x, y, yaw = z[0], z[1], z[2]
         for _ in range(substeps):
-            pose = self.rk4_pose(pose, u, h, lib=ca, vector=lambda parts: ca.vertcat(*parts))
-        return ca.Function("bicycle_step", [z, u], [ca.vertcat(pose, u)], ["z", "u"], ["z_next"])
+            x, y, yaw = x + length * ca.cos(yaw + phi), y + length * ca.sin(yaw + phi), yaw + turn
+        return ca.Function("bicycle_step", [z, u], [ca.vertcat(x, y, yaw, u)], ["z", "u"], ["z_next"])
 
 
 def brake_speed(v: float, dv: float) -> float:

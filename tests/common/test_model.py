@@ -34,13 +34,18 @@ def test_constant_steering_circle_closed_form(v, delta, yaw0):
     assert z[:3] == pytest.approx(expected, abs=1e-9)
 
 
-def test_casadi_step_matches_numpy_step():
-    f = MODEL.casadi_step(0.2)
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        z = rng.uniform([-1, -1, -3, 0, -0.6], [1, 1, 3, 0.8, 0.6])
-        u = rng.uniform([0, -0.6], [0.8, 0.6])
-        assert np.asarray(f(z, u)).ravel() == pytest.approx(MODEL.step(z, u, 0.2), abs=1e-12)
+CASADI_STEPS = {substeps: MODEL.casadi_step(0.2, substeps) for substeps in (1, 3)}
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-5.0, 5.0), min_size=3, max_size=3), st.floats(-0.8, 0.8), st.floats(-0.6, 0.6),
+       st.sampled_from([1, 3]))
+def test_casadi_step_in_closed_form_matches_the_stage_by_stage_rk4(pose, speed, steer, substeps):
+    """The OCP's step (RK4 in closed form) against the numpy RK4 that evaluates every stage, reversing included."""
+    z = np.array([*pose, 0.3, -0.1])
+    u = np.array([speed, steer])
+    got = np.asarray(CASADI_STEPS[substeps](z, u)).ravel()
+    assert got == pytest.approx(MODEL.step(z, u, 0.2, substeps), abs=1e-12)
 
 
 def test_vectorized_pose_step_matches_single():
