@@ -24,7 +24,6 @@ the controller's prediction and the plant cannot drift apart.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -35,7 +34,6 @@ STATE_DIM = 5
 INPUT_DIM = 2
 X, Y, YAW, SPEED, STEER = range(5)
 
-_NP = SimpleNamespace(sin=np.sin, cos=np.cos, tan=np.tan, atan=np.arctan)
 
 
 @dataclass(frozen=True)
@@ -59,23 +57,23 @@ class VehicleModel:
         p = self.params
         return np.array([p.max_acceleration_mps2 * dt_s, p.max_steering_rate_radps * dt_s])
 
-    def pose_rhs(self, pose: Any, u: Any, lib: Any = _NP) -> list[Any]:
-        """Time derivative of [x, y, yaw] under input u = [speed, steering]; lib: numpy or casadi."""
+    def pose_rhs(self, pose: np.ndarray, u: np.ndarray) -> list[np.ndarray]:
+        """Time derivative of [x, y, yaw] under input u = [speed, steering] (numpy, vectorized over trailing axes)."""
         p = self.params
         speed, steer = u[0], u[1]
-        beta = lib.atan(p.rear_axle_to_cg_m / p.wheelbase_m * lib.tan(steer))
+        beta = np.arctan(p.rear_axle_to_cg_m / p.wheelbase_m * np.tan(steer))
         return [
-            speed * lib.cos(pose[2] + beta),
-            speed * lib.sin(pose[2] + beta),
-            speed * lib.cos(beta) * lib.tan(steer) / p.wheelbase_m,
+            speed * np.cos(pose[2] + beta),
+            speed * np.sin(pose[2] + beta),
+            speed * np.cos(beta) * np.tan(steer) / p.wheelbase_m,
         ]
 
-    def rk4_pose(self, pose: Any, u: Any, h: float, lib: Any = _NP, vector: Any = np.array) -> Any:
+    def rk4_pose(self, pose: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
         """One classical Runge-Kutta step of length h [s] for the pose."""
-        k1 = vector(self.pose_rhs(pose, u, lib))
-        k2 = vector(self.pose_rhs(pose + h / 2 * k1, u, lib))
-        k3 = vector(self.pose_rhs(pose + h / 2 * k2, u, lib))
-        k4 = vector(self.pose_rhs(pose + h * k3, u, lib))
+        k1 = np.array(self.pose_rhs(pose, u))
+        k2 = np.array(self.pose_rhs(pose + h / 2 * k1, u))
+        k3 = np.array(self.pose_rhs(pose + h / 2 * k2, u))
+        k4 = np.array(self.pose_rhs(pose + h * k3, u))
         return pose + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     def step(self, z: np.ndarray, u: np.ndarray, dt_s: float, substeps: int = 1) -> np.ndarray:
