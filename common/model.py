@@ -35,7 +35,6 @@ INPUT_DIM = 2
 X, Y, YAW, SPEED, STEER = range(5)
 
 
-
 @dataclass(frozen=True)
 class VehicleModel:
     """Kinematic bicycle with limits; see the module docstring for the state layout."""
@@ -149,8 +148,8 @@ class VehicleModel:
         and cos a + 4 cos(a + t/2) + cos(a + t) = (4 + 2 cos t/2) cos(a + t/2) with t = h w. A step of length h is
         then ``x+ = x + s cos(psi + phi)``, ``y+ = y + s sin(psi + phi)``, ``psi+ = psi + h w`` with
         ``s = h v (4 + 2 cos(h w / 2)) / 6`` and ``phi = beta + h w / 2``, functions of the input alone: equal to
-        the stage-by-stage RK4 up to rounding, and a fifth of its expression (the OCP's Hessian of the Lagrangian
-        and Jacobian are evaluated every solver iteration)."""
+        the stage-by-stage RK4 up to rounding, in less than half its instructions, and its Hessian too (the OCP's
+        Hessian of the Lagrangian and Jacobian are evaluated every solver iteration)."""
         import casadi as ca
 
         z = ca.SX.sym("z", STATE_DIM)
