@@ -13,7 +13,7 @@ import numpy as np
 
 from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.feasibility import check_plans
-from agent.ocp import MultiVehicleOcp
+from agent.ocp import MultiVehicleOcp, SolveLog
 from agent.protocol import braking_plan, shifted_plan, shifted_warm_start
 from agent.solvers import SolverSource
 from common.config import Config
@@ -26,7 +26,7 @@ from common.scenario import FleetReferences, ReferencePath
 class CentralController:
     """The CMPC controller for all vehicles of a scenario."""
 
-    def __init__(self, paths: list[ReferencePath], cfg: Config, solve_log: dict[int, list[float]] | None = None):
+    def __init__(self, paths: list[ReferencePath], cfg: Config, solve_log: SolveLog | None = None):
         self.node = CENTRAL
         self.cfg = cfg
         self.n = len(paths)
@@ -37,7 +37,7 @@ class CentralController:
                                    source=SolverSource.from_config(cfg.controller))
         self.solver_effort = 0.0  # the solver work (OcpResult.work) of every solve so far (the modelled time)
         if solve_log is not None:
-            self.ocp.solve_times_s = solve_log.setdefault(self.n, [])
+            self.ocp.solve_log = solve_log.setdefault(self.n, [])
         self.n_p, self.dt_s = cfg.controller.horizon_steps, cfg.controller.dt_s
         self._prev: np.ndarray | None = None  # (N, N_p + 1, 5) last applied plans
         self.result: StepResult | None = None

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from agent.cmpc import CentralController
 from agent.committed import CommittedAgent
 from agent.controller import Controller
+from agent.ocp import SolveLog
 from agent.protocol import ScdmpcAgent, SolverBank
 from common.config import Config
 from common.nodes import CENTRAL, Node
@@ -14,7 +15,7 @@ from common.scenario import ReferencePath
 
 
 def make_controller(kind: str, node: Node, paths: list[ReferencePath], cfg: Config, solvers: object | None = None,
-                    solve_log: dict[int, list[float]] | None = None,
+                    solve_log: SolveLog | None = None,
                     on_built: Callable[[int, int], None] | None = None) -> Controller:
     """The controller ``kind`` (``scdmpc`` or ``cmpc``) for ``node`` (SCDMPC: the ``controller.variant``
     agent, :class:`agent.committed.CommittedAgent` or :class:`agent.protocol.ScdmpcAgent`); solvers: a shared

@@ -44,7 +44,7 @@ import hashlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -78,6 +78,19 @@ def reference_guess(z0: np.ndarray, references: np.ndarray) -> np.ndarray:
     guess[:, 1:, :3] = align_reference_yaw(references, z0[:, YAW])[:, :, :3]
     guess[:, 1:, SPEED] = references[:, :, 3]
     return guess
+
+
+class SolveRecord(NamedTuple):
+    """One solve as a benchmark records it (``MultiVehicleOcp.solve_log``): its wall time, the solver's iterations,
+    and the part of the time fatrop spent on its search directions (its own linear algebra: the Riccati recursion;
+    NaN for Ipopt, whose statistics do not say)."""
+
+    solve_time_s: float
+    iterations: int
+    search_direction_s: float
+
+
+SolveLog = dict[int, list[SolveRecord]]  # vehicles of the problem -> every solve (benchmarks)
 
 
 @dataclass(frozen=True)
@@ -167,7 +180,7 @@ class MultiVehicleOcp:
             if descriptor:
                 self.source.remember(descriptor, {"lbw": self._lbw, "ubw": self._ubw, "lbg": self._lbg, "ubg": self._ubg})
         self._index_maps()
-        self.solve_times_s: list[float] | None = None  # set to [] to record every solve (benchmarks)
+        self.solve_log: list[SolveRecord] | None = None  # set to [] to record every solve (benchmarks)
         self._call: BufferedSolver | None = None  # the solver on numpy memory, made at the first solve
         self._recent: dict[bytes, OcpResult] = {}  # the last RECENT_SOLVES results by their problem's digest (_run)
         self.remember_solves = False  # keep them (set by a bank that several agents share: SolverBank.share)
@@ -493,9 +506,10 @@ class MultiVehicleOcp:
         t0 = time.perf_counter()
         xs, cost = self._call(x0, p, lbw, ubw)
         dt = time.perf_counter() - t0
-        if self.solve_times_s is not None:
-            self.solve_times_s.append(dt)
         stats = self._call.stats()
+        if self.solve_log is not None:
+            self.solve_log.append(SolveRecord(dt, int(stats.get("iter_count", -1)),
+                                              float(stats.get("fatrop", {}).get("compute_sd_time", np.nan))))
         states = np.transpose(xs[self._z_index], (1, 0, 2)).copy()
         states[:, 0, :] = z0
         result = OcpResult(states=states, success=bool(stats.get("success", False)),

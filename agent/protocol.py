@@ -45,7 +45,7 @@ import numpy as np
 
 from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.feasibility import Feasibility, check_plans
-from agent.ocp import MultiVehicleOcp, reference_guess
+from agent.ocp import MultiVehicleOcp, SolveLog, reference_guess
 from agent.solvers import SolverSource, problem_descriptor
 from agent.sync import average, metropolis_weights, owner_weights, spread, unwrap_like
 from common.config import Config
@@ -70,9 +70,9 @@ class SolverBank:
     cost 25 % of the solve time (measured: 4 vehicles, median 8.1 ms with two slots, 6.1 ms without).
     """
 
-    def __init__(self, model: VehicleModel, cfg: Config, solve_log: dict[int, list[float]] | None = None):
+    def __init__(self, model: VehicleModel, cfg: Config, solve_log: SolveLog | None = None):
         self.model, self.cfg = model, cfg
-        self.solve_log = solve_log  # if given: vehicles -> every solve time [s] (benchmarks)
+        self.solve_log = solve_log  # if given: vehicles -> every solve (benchmarks)
         self._ocps: dict[tuple[int, int, bool], MultiVehicleOcp] = {}
         self.source = SolverSource.from_config(cfg.controller)  # interpreted or compiled (agent/solvers.py)
         self.build_ns = 0  # wall time spent building solvers so far (see work_clock_ns)
@@ -105,7 +105,7 @@ class SolverBank:
             ocp = MultiVehicleOcp(self.model, self.cfg.controller, m, None, key[1], tube=tube, source=self.source,
                                   descriptor=descriptor)
             if self.solve_log is not None:
-                ocp.solve_times_s = self.solve_log.setdefault(m, [])
+                ocp.solve_log = self.solve_log.setdefault(m, [])
             ocp.remember_solves = self.shared
             self._ocps[key] = ocp
             self.build_ns += time.perf_counter_ns() - t0
@@ -139,7 +139,7 @@ class SolverBank:
         return self.source.holds(self.descriptor(m, slots, tube))
 
     @staticmethod
-    def for_fleet(cfg: Config, n_vehicles: int, solve_log: dict[int, list[float]] | None = None,
+    def for_fleet(cfg: Config, n_vehicles: int, solve_log: SolveLog | None = None,
                   on_built: Callable[[int, int], None] | None = None) -> SolverBank:
         """A bank with every solver an agent of an ``n_vehicles`` fleet can need, built now; ``on_built(done, total)``
         after each one (an agent's start-up progress)."""

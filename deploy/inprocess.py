@@ -39,6 +39,7 @@ import numpy as np
 
 from agent.controller import Controller, StepResult, activate, advances_on
 from agent.factory import make_controller
+from agent.ocp import SolveLog
 from agent.protocol import SolverBank
 from common import codec
 from common.activation import Activation
@@ -143,7 +144,7 @@ class TimedBus:
         self.drain(partial(self.timeline.next, t_ns))
 
 
-def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dict[int, list[float]] | None = None,
+def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: SolveLog | None = None,
                       bank: SolverBank | None = None) -> list[Controller]:
     """Every controller of a run: the central one (CMPC) or one agent per vehicle sharing one solver bank
     (``bank``, or a new one), which builds each solver when first needed."""
@@ -155,7 +156,7 @@ def build_controllers(kind: str, scenario: Scenario, cfg: Config, solve_log: dic
 
 
 def simulate(scenario: Scenario, cfg: Config, controller: str, progress: Callable[[int, int], None] | None = None,
-             solve_log: dict[int, list[float]] | None = None,
+             solve_log: SolveLog | None = None,
              inspect: Callable[[int, list[Controller]], None] | None = None,
              bank: SolverBank | None = None) -> SimOutcome:
     """Closed-loop run of ``controller`` ("scdmpc" or "cmpc") on ``scenario``; see module docstring.

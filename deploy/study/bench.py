@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.ocp import SolveLog, SolveRecord
 from common.config import load_config
 from common.files import write_json_atomic
 from common.keys import replay_control
@@ -85,10 +86,18 @@ def _pin(cores: int) -> str:
         return "not pinned (sched_setaffinity unavailable)"
 
 
-def _stats(times_s: list[float]) -> dict:
-    ms = np.array(times_s) * 1e3
+def _stats(records: list[SolveRecord]) -> dict:
+    """Solve times (median, p99, max), the solver's iterations (median) and, for fatrop, the time of its search
+    directions per iteration (median over the solves): its own linear algebra, which compiling does not touch."""
+    if not records:
+        return {"solves": 0}
+    ms = np.array([r.solve_time_s for r in records]) * 1e3
+    iterations = np.array([max(r.iterations, 1) for r in records])
+    sd_ms = np.array([r.search_direction_s for r in records]) * 1e3 / iterations
+    known = sd_ms[np.isfinite(sd_ms)]
     return {"solves": int(ms.size), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max())}
+            "max_ms": float(ms.max()), "iterations_median": float(np.median(iterations)),
+            "search_direction_ms_per_iteration": round(float(np.median(known)), 4) if known.size else None}
 
 
 def _solve_rows(args: argparse.Namespace, counts: list[int], controller: str, full_coupling: bool) -> list[dict]:
@@ -100,7 +109,7 @@ def _solve_rows(args: argparse.Namespace, counts: list[int], controller: str, fu
         if args.duration:
             overrides.append(f"sim.duration_s={args.duration}")
         cfg = load_config(args.config, overrides)
-        log: dict[int, list[float]] = {}
+        log: SolveLog = {}
         failures = 0
         for seed in args.seeds:
             failures += inprocess.simulate(formation(n, seed, cfg), cfg, controller, solve_log=log).summary["solver_failures"]

@@ -54,11 +54,28 @@ def test_a_problem_solved_just_before_is_given_again_only_where_the_ocp_remember
     refs = _line_ref(0.5, 0.5, 0.0, 0.5)[None]
     for remember in (False, True):
         ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0)
-        ocp.remember_solves, ocp.solve_times_s = remember, []
+        ocp.remember_solves, ocp.solve_log = remember, []
         first, again = ocp.solve(z0, refs, np.ones(1)), ocp.solve(z0, refs, np.ones(1))
         assert np.array_equal(first.states, again.states)
-        assert len(ocp.solve_times_s) == (1 if remember else 2)
+        assert len(ocp.solve_log) == (1 if remember else 2)
         assert (ocp.replayed_ns > 0) == remember
+
+
+def test_a_recorded_solve_says_its_iterations_and_fatrops_share_of_its_time():
+    """The benchmarks' record of a solve: the result's iterations, and fatrop's search directions (its own linear
+    algebra) as a part of the solve's wall time; Ipopt does not say."""
+    z0 = np.array([[0.5, 0.5, 0.0, 0.5, 0.0]])
+    refs = _line_ref(0.5, 0.5, 0.0, 0.5)[None]
+    for solver in ("fatrop", "ipopt"):
+        ocp = MultiVehicleOcp(MODEL, CFG.controller, 1, [], 0, solver=solver)
+        ocp.solve_log = []
+        result = ocp.solve(z0, refs, np.ones(1))
+        (record,) = ocp.solve_log
+        assert record.iterations == result.iterations >= 1 and record.solve_time_s == result.solve_time_s
+        if solver == "fatrop":
+            assert 0 < record.search_direction_s < record.solve_time_s
+        else:
+            assert np.isnan(record.search_direction_s)
 
 
 def test_acceleration_limit_binds_from_standstill():

@@ -206,6 +206,16 @@ def test_bench_plant_times_both_plants_on_the_same_steps(tmp_path):
     assert all(r["median_ms"] > 0 and r["p99_ms"] >= r["median_ms"] for r in rows)
 
 
+def test_bench_ocp_reports_iterations_and_fatrops_linear_algebra_per_iteration(tmp_path):
+    out = tmp_path / "ocp.json"
+    assert main(["bench", "ocp", "--vehicles", "2", "--seeds", "2", "--duration", "2", "--cores", "64",  # 2 solve together
+                 "--set", "controller.compiled_solvers=off", "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["vehicles"] == 2 and row["solver"] == "fatrop" and row["solves"] > 0 and row["iterations_median"] >= 1
+    # the linear algebra of the median iteration is a part of a solve (the slowest one, at the most)
+    assert 0 < row["search_direction_ms_per_iteration"] * row["iterations_median"] < row["max_ms"]
+
+
 def test_bench_agent_splits_every_agent_step_into_solver_and_the_rest(tmp_path):
     out = tmp_path / "agent.json"
     assert main(["bench", "agent", "--vehicles", "2", "--seeds", "1", "--duration", "1", "--cores", "64",
