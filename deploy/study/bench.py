@@ -2,8 +2,9 @@
 
 * ``ocp``: solve time of the local OCP with M = 2..6 vehicles at the default horizon, on the
   problems an agent really meets: closed-loop SCDMPC runs of the formation in which every agent is
-  coupled to every other (so each local problem has M vehicles), every solve timed.
-* ``cmpc``: solve time of the central OCP for N vehicles in closed-loop CMPC runs.
+  coupled to every other (so each local problem has M vehicles), every solve timed; with the solver's iterations
+  and fatrop's search direction per iteration (its own linear algebra, which compiling does not touch).
+* ``cmpc``: the same for the central OCP for N vehicles in closed-loop CMPC runs.
 * ``solvers``: interpreted against compiled solvers (``agent/solvers.py``) on every OCP of
   closed-loop runs, interleaved (``deploy/study/solver_bench.py``).
 * ``agent``: one agent's step in closed-loop SCDMPC runs of the formation (in-process, ``--vehicles`` x
