@@ -197,6 +197,18 @@ class ScenarioConfig:
                                   lo=0.0, hi=2.0)
     yield_patience_s: float = _f(5.0, "s", "... unless the other has not progressed 5 cm along its path for this long "
                                  "(a vehicle stuck elsewhere is not waited for)", lo=0.0, hi=3600.0)
+    start_head_on_m: float = _f(0.0, "m", "committed variant: where the first stretches this long of two vehicles' "
+                                "reference paths meet head-on (closer than start_head_on_clearance_m, more than 120 degrees "
+                                "apart, at points both reach within start_head_on_lag_m of each other), the larger id takes "
+                                "the shortest of its other Dubins paths, inside the area and at most start_head_on_detour_m "
+                                "longer, that meet the fewest (two forward-only vehicles that meet nose to nose cannot "
+                                "leave; 0, the default: never; 1 m resolves such a pair, but the formations of 16 and 20 reach 6/10 and "
+                                "5/10 with it, docs/results.md §27)", lo=0.0, hi=10.0)
+    start_head_on_clearance_m: float = _f(0.45, "m", "... closer than this", lo=0.0, hi=2.0)
+    start_head_on_detour_m: float = _f(1.5, "m", "... at most this much longer than its shortest path (a loop through "
+                                       "the others' starts makes more conflicts than it removes)", lo=0.0, hi=100.0)
+    start_head_on_lag_m: float = _f(0.3, "m", "... at points both reach within this distance of each other", lo=0.0,
+                                    hi=10.0)
     deadlock_window_s: float = _f(5.0, "s", "a vehicle off its goal that has not moved for this long is in a deadlock",
                                   lo=0.2, hi=3600.0)
     deadlock_motion_m: float = _f(0.02, "m", "... moved: left a circle of this radius around where it stands", lo=0.0,

@@ -358,6 +358,49 @@ class FleetReferences:
         self._near_cache: dict[int, tuple[ReferencePath, np.ndarray]] = {}  # vehicle -> (its path, :meth:`_gaps_ahead`)
         # (waiting, waited for) -> (their paths, the points computed from, residue -> :meth:`_last_near`)
         self._pair_cache: dict[tuple[int, int], tuple[ReferencePath, ReferencePath, int, int, dict[int, np.ndarray]]] = {}
+        if replan is not None and replan.scenario.start_head_on_m > 0:
+            self._untangle_starts()
+
+    def _untangle_starts(self) -> None:
+        """In id order, a vehicle whose path's first ``scenario.start_head_on_m`` meet the first stretch of a smaller id's
+        path head-on (closer than ``start_head_on_clearance_m``, more than 120 degrees apart, at points both reach within
+        ``start_head_on_lag_m`` of each other) takes the shortest of its other Dubins paths (inside the area, at most
+        ``start_head_on_detour_m`` longer) that meet the fewest, if that is fewer. Two forward-only vehicles that start turning towards each other on nearly the
+        same circle stop nose to nose, and neither can leave (docs/results.md §27)."""
+        sc = self.replan.scenario  # type: ignore[union-attr]
+
+        def first(path: ReferencePath) -> np.ndarray:
+            return path.points[:bisect.bisect_right(path.arc_lengths, sc.start_head_on_m):4]
+
+        def tangles(a: np.ndarray, before: list[np.ndarray]) -> int:  # how many of the paths before it a meets head-on
+            count = 0
+            for b in before:
+                meet = closer_than(a[:, :2], b[:, :2], sc.start_head_on_clearance_m)
+                meet &= np.cos(np.subtract.outer(a[:, 2], b[:, 2])) < -0.5
+                meet &= np.abs(np.subtract.outer(a[:, 3], b[:, 3])) < sc.start_head_on_lag_m
+                count += bool(meet.any())
+            return count
+
+        chosen: list[np.ndarray] = []
+        for j, tr in enumerate(self.trackers):
+            path = tr.path
+            worst = tangles(first(path), chosen)
+            if worst:
+                here, goal = tuple(path.points[0, :3]), tuple(path.points[-1, :3])
+                area = path.area_m or sc.area_m
+                pre_goal = (goal[0] - sc.approach_m * math.cos(goal[2]), goal[1] - sc.approach_m * math.sin(goal[2]), goal[2])
+                for w in range(1, len(dubins.all_paths(here, pre_goal, sc.turning_radius_m))):  # shortest first
+                    other = _make_path(here, goal, sc.approach_m, self.replan, area, w)  # type: ignore[arg-type]
+                    if other.length_m > tr.path.length_m + sc.start_head_on_detour_m:
+                        break  # the words come shortest first
+                    count = tangles(first(other), chosen) if _inside(other.points, area, sc.path_margin_m) else worst
+                    if count < worst:
+                        path, worst = other, count
+                    if not worst:
+                        break
+                if path is not tr.path:
+                    self.paths[j], self.trackers[j] = path, ProgressTracker(path, self.max_speed_mps)
+            chosen.append(first(path))
 
     def update(self, states: np.ndarray, t_s: float) -> np.ndarray:
         """Update every tracker from states (N, >=2); returns the progress (N,) [m]."""

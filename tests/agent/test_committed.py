@@ -164,6 +164,21 @@ def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth,
     assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
 
 
+def test_two_vehicles_that_start_turning_towards_each_other_reach_their_goals_and_stop_nose_to_nose_without_the_rule():
+    # vehicles 7 and 12 of the formation of 20, seed 6 (rounded): both face away from their goals, 0.73 m apart, and
+    # their shortest paths turn on nearly the same circle in opposite directions; CMPC reaches both goals (8.4 s); the
+    # rule (scenario.start_head_on_m, off by default: docs/results.md §27) gives the second vehicle another path
+    scenario = Scenario(area_m=(4.0, 4.0), starts=((1.795, 1.65, -1.136), (2.524, 1.662, -1.817)),
+                        goals=((1.374, 3.6, np.pi / 2), (2.089, 3.6, np.pi / 2)), approach_m=0.4)
+    for rule, reached in ((1.0, True), (0.0, False)):
+        cfg = build_config({}, ["sim.duration_s=12", "sim.timing=ideal", f"scenario.start_head_on_m={rule}"])
+        s = simulate(scenario, cfg, "scdmpc").summary
+        assert s["collisions"] == 0 and s["min_distance_m"] >= cfg.controller.safety_distance_m
+        assert s["reached_formation"] is reached and s["deadlocks"] == (0 if reached else 2)
+        if not reached:  # nose to nose, for good: forward driving cannot undo it
+            assert s["min_distance_m"] < 0.27 and s["vehicles_at_goal"] == 0
+
+
 @pytest.mark.slow
 def test_a_dense_swap_of_nine_is_planned_as_one_cluster_and_reaches_every_goal():
     # all nine paths cross in the middle: split into clusters of 6 and 3 (the former component limit of 8), the two

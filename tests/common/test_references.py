@@ -214,3 +214,57 @@ def test_the_digest_is_the_same_for_the_same_states_seen_and_tells_an_agent_that
     for t in times:
         c.update(beside, t)
     assert c.digest() == a.digest()  # a third agent that saw every list agrees with a
+
+
+# two vehicles that start 0.73 m apart, both facing away from their goals, whose shortest paths turn towards each other
+# on nearly the same circle (the formation of 20, seed 6, vehicles 7 and 12, rounded)
+UNTANGLE = build_config({}, ["scenario.start_head_on_m=1.0"])  # the rule is off by default (docs/results.md §27)
+HEAD_ON = Scenario(area_m=(4.0, 4.0), starts=((1.795, 1.65, -1.136), (2.524, 1.662, -1.817)),
+                   goals=((1.374, 3.6, np.pi / 2), (2.089, 3.6, np.pi / 2)), approach_m=0.4)
+
+
+def _meets_head_on(a: ReferencePath, b: ReferencePath, cfg, slack: float = 0.0) -> bool:
+    """Straight from the definition, on every point of both paths (the rule looks at every 4th, 4 cm apart): the first
+    stretches of a and b come closer than the clearance, more than 120 degrees apart, at points whose arc lengths differ
+    by less than the lag; ``slack`` > 0 widens every limit (by 4 cm, 4 cm and 0.05 in the cosine) and < 0 narrows it."""
+    sc = cfg.scenario
+    pa, pb = (p.points[p.points[:, 3] <= sc.start_head_on_m] for p in (a, b))
+    d = np.hypot(*(pa[:, None, :2] - pb[None, :, :2]).transpose(2, 0, 1))
+    against = np.cos(pa[:, None, 2] - pb[None, :, 2]) < -0.5 + 0.05 * slack
+    together = np.abs(pa[:, None, 3] - pb[None, :, 3]) < sc.start_head_on_lag_m + 0.04 * slack
+    return bool(((d < sc.start_head_on_clearance_m + 0.04 * slack) & against & together).any())
+
+
+def test_of_two_vehicles_whose_paths_meet_head_on_at_the_start_the_larger_id_takes_another_path():
+    paths = HEAD_ON.paths(UNTANGLE)
+    assert _meets_head_on(paths[0], paths[1], UNTANGLE)
+    refs = FleetReferences(paths, UNTANGLE.vehicle.max_speed_mps, replan=UNTANGLE)
+    assert refs.paths[0] is paths[0] and refs.paths[1] is not paths[1]
+    new = refs.paths[1]
+    assert not _meets_head_on(paths[0], new, UNTANGLE, slack=-1)
+    assert np.allclose(new.points[0, :3], HEAD_ON.starts[1]) and np.allclose(new.points[-1, :2], HEAD_ON.goals[1][:2])
+    assert new.length_m > paths[1].length_m  # the shortest path is the one that met the other
+    assert refs.trackers[1].path is new
+    # the same paths in every agent; none changed without the rule, nor for the metrics (no replan)
+    again = FleetReferences(HEAD_ON.paths(UNTANGLE), UNTANGLE.vehicle.max_speed_mps, replan=UNTANGLE)
+    assert np.array_equal(again.paths[1].points, new.points) and again.digest() == refs.digest()
+    assert all(p is q for p, q in zip(FleetReferences(paths, 0.8, replan=CFG).paths, paths))  # the default: off
+    assert all(p is q for p, q in zip(FleetReferences(paths, 0.8).paths, paths))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from([("formation", 8), ("formation", 16), ("random", 6), ("crossing", 6)]), st.integers(1, 40))
+def test_a_changed_start_path_meets_fewer_paths_of_smaller_ids_head_on_and_still_joins_start_and_goal(family, seed):
+    scenario = family_scenario(family[0], family[1], seed, UNTANGLE)
+    paths = scenario.paths(UNTANGLE)
+    refs = FleetReferences(paths, UNTANGLE.vehicle.max_speed_mps, replan=UNTANGLE)
+    for j, (old, new) in enumerate(zip(paths, refs.paths)):
+        if new is old:
+            continue
+        before = refs.paths[:j]  # the paths chosen for the smaller ids: the new one meets fewer of them
+        assert sum(_meets_head_on(b, new, UNTANGLE, slack=-1) for b in before) < \
+            sum(_meets_head_on(b, old, UNTANGLE, slack=1) for b in before)
+        assert np.allclose(new.points[0, :3], old.points[0, :3]) and np.allclose(new.points[-1, :2], old.points[-1, :2])
+        assert new.length_m <= old.length_m + UNTANGLE.scenario.start_head_on_detour_m + 1e-9
+        margin = UNTANGLE.scenario.path_margin_m
+        assert (new.points[:, :2] >= margin - 1e-9).all() and (new.points[:, :2] <= np.array(scenario.area_m) - margin + 1e-9).all()
