@@ -202,8 +202,8 @@ class ScenarioConfig:
                                 "apart, at points both reach within start_head_on_lag_m of each other), the larger id takes "
                                 "the shortest of its other Dubins paths, inside the area and at most start_head_on_detour_m "
                                 "longer, that meet the fewest (two forward-only vehicles that meet nose to nose cannot "
-                                "leave; 0, the default: never; 1 m resolves such a pair, but the formations of 16 and 20 reach 6/10 and "
-                                "5/10 with it, docs/results.md §27)", lo=0.0, hi=10.0)
+                                "leave; 0, the default: never; 1 m resolves such a pair, but the formations of 16 and 20 "
+                                "reach 6/10 and 5/10 with it, docs/results.md §27)", lo=0.0, hi=10.0)
     start_head_on_clearance_m: float = _f(0.45, "m", "... closer than this", lo=0.0, hi=2.0)
     start_head_on_detour_m: float = _f(1.5, "m", "... at most this much longer than its shortest path (a loop through "
                                        "the others' starts makes more conflicts than it removes)", lo=0.0, hi=100.0)

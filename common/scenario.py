@@ -365,8 +365,9 @@ class FleetReferences:
         """In id order, a vehicle whose path's first ``scenario.start_head_on_m`` meet the first stretch of a smaller id's
         path head-on (closer than ``start_head_on_clearance_m``, more than 120 degrees apart, at points both reach within
         ``start_head_on_lag_m`` of each other) takes the shortest of its other Dubins paths (inside the area, at most
-        ``start_head_on_detour_m`` longer) that meet the fewest, if that is fewer. Two forward-only vehicles that start turning towards each other on nearly the
-        same circle stop nose to nose, and neither can leave (docs/results.md §27)."""
+        ``start_head_on_detour_m`` longer) that meet the fewest, if that is fewer. Two forward-only vehicles that start
+        turning towards each other on nearly the same circle stop nose to nose, and neither can leave (docs/results.md
+        §27). Only from the paths' starts: where the references are built."""
         sc = self.replan.scenario  # type: ignore[union-attr]
 
         def first(path: ReferencePath) -> np.ndarray:
