@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import bisect
 import hashlib
+import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -234,6 +236,14 @@ def assign_goals(starts: list[Pose], goals: list[Pose]) -> list[Pose]:
     return assigned
 
 
+def _paths_by_length(start: Pose, goal: Pose, cfg: Config, area_m: tuple[float, float]) -> Iterator[ReferencePath]:
+    """Every Dubins reference path start -> goal (with the final approach, ``scenario.approach_m``), shortest first."""
+    sc = cfg.scenario
+    pre_goal = (goal[0] - sc.approach_m * math.cos(goal[2]), goal[1] - sc.approach_m * math.sin(goal[2]), goal[2])
+    for word in range(len(dubins.all_paths(start, pre_goal, sc.turning_radius_m))):
+        yield _make_path(start, goal, sc.approach_m, cfg, area_m, word)
+
+
 def _inside(points: np.ndarray, area: tuple[float, float], margin: float) -> bool:
     return bool((points[:, 0] >= margin).all() and (points[:, 0] <= area[0] - margin).all()
                 and (points[:, 1] >= margin).all() and (points[:, 1] <= area[1] - margin).all())
@@ -387,11 +397,10 @@ class FleetReferences:
             path = tr.path
             worst = tangles(first(path), chosen)
             if worst:
-                here, goal = tuple(path.points[0, :3]), tuple(path.points[-1, :3])
                 area = path.area_m or sc.area_m
-                pre_goal = (goal[0] - sc.approach_m * math.cos(goal[2]), goal[1] - sc.approach_m * math.sin(goal[2]), goal[2])
-                for w in range(1, len(dubins.all_paths(here, pre_goal, sc.turning_radius_m))):  # shortest first
-                    other = _make_path(here, goal, sc.approach_m, self.replan, area, w)  # type: ignore[arg-type]
+                start, goal = tuple(path.points[0, :3]), tuple(path.points[-1, :3])
+                others = _paths_by_length(start, goal, self.replan, area)  # type: ignore[arg-type]
+                for other in itertools.islice(others, 1, None):  # the shortest is its path
                     if other.length_m > tr.path.length_m + sc.start_head_on_detour_m:
                         break  # the words come shortest first
                     count = tangles(first(other), chosen) if _inside(other.points, area, sc.path_margin_m) else worst
@@ -528,9 +537,7 @@ class FleetReferences:
         self._still_since[j] = None
         area = tr.path.area_m or sc.area_m
         here = (float(state[0]), float(state[1]), float(state[2]))
-        pre_goal = (goal[0] - sc.approach_m * math.cos(goal[2]), goal[1] - sc.approach_m * math.sin(goal[2]), goal[2])
-        words = len(dubins.all_paths(here, pre_goal, sc.turning_radius_m))
-        inside = (p for p in (_make_path(here, tuple(goal), sc.approach_m, self.replan, area, w) for w in range(words))
+        inside = (p for p in _paths_by_length(here, tuple(goal), self.replan, area)  # type: ignore[arg-type]
                   if _inside(p.points, area, sc.path_margin_m))
         path = next(inside, None)  # the shortest that stays inside the area
         if path is None:
