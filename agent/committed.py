@@ -95,6 +95,10 @@ from common.model import SPEED, STEER, YAW
 from common.scenario import ReferencePath
 
 TUBE_SLACK_M = 1e-3  # a verified plan keeps within rho + this of its committed plan
+SIDE_RAMP_SAMPLES = 5  # a sideways start reaches the tube's radius at this sample (1 s)
+SIDE_START_MPS = 0.3  # ... and drives at least this fast from sample 1 on
+SIDE_STALL_FRACTION = 0.5  # a plan that drives less than this of its reference's way brakes (_side_starts)
+HEAD_ON_RAD = 2 * np.pi / 3  # two headings more than this apart face each other (head_on)
 SAFETY_SLACK_M = 1e-4  # ... and within this of the safety distance at the samples (the solver's tolerance)
 PARKED_SPEED_MPS = 0.05  # a vehicle within its goal tolerance, and its committed plan, slower than this is parked
 BETWEEN_SLACK_M = 5e-3  # ... and within this between the samples, where the OCP does not look (half the 1 cm that
@@ -133,6 +137,16 @@ def conflict_threshold_m(cfg: Config) -> float:
     """Committed plans closer than this must not be re-planned at the same time (two tubes + d_safe)."""
     cc = cfg.controller
     return cc.safety_distance_m + 2 * (cc.committed_tube_m + TUBE_SLACK_M) + SAFETY_SLACK_M
+
+
+def head_on(refs: np.ndarray, within_m: float) -> tuple[int, ...]:
+    """The indices of the references (M, T, >=3: x, y, yaw at the same samples) that meet another head-on: closer
+    than within_m at a sample at which their headings are more than ``HEAD_ON_RAD`` apart."""
+    a, b = _pairs(len(refs))
+    close = np.hypot(*(refs[a, :, :2] - refs[b, :, :2]).transpose(2, 0, 1)) < within_m
+    apart = np.abs(np.angle(np.exp(1j * (refs[a, :, 2] - refs[b, :, 2])))) > HEAD_ON_RAD
+    meet = (close & apart).any(axis=1)
+    return tuple(sorted({*a[meet].tolist(), *b[meet].tolist()}))
 
 
 def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int, tuple[int, ...]]:
@@ -753,24 +767,63 @@ class CommittedAgent(SingleVehicleAgent):
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
         fronts = self._front_distances(members, mine, slots, ocp) if ocp.front_m else None
-        res = ocp.solve(start, refs, self._weights(members), hard, mine,
-                        tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
-                        obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
-                        first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
-                        front_distances_m=fronts)
-        s.solver_time_ns += int(res.solve_time_s * 1e9)
-        s.solves += 1
-        s.solver_failures += not res.success
-        self.solver_effort += res.work
-        plans = self.model.rollout_many(start, res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
-        held = not self._verify(members, mine, plans, others)
-        if held:
-            plans = mine
+        plans, held, cost = mine, True, np.inf
+        starts, first = [mine], True
+        while starts:
+            res = ocp.solve(start, refs, self._weights(members), hard, starts.pop(0),
+                            tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
+                            obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
+                            first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
+                            front_distances_m=fronts)
+            s.solver_time_ns += int(res.solve_time_s * 1e9)
+            s.solves += 1
+            s.solver_failures += not res.success and first
+            self.solver_effort += res.work
+            if res.cost < (cost * (1.0 - cc.committed_side_start_gain) if np.isfinite(cost) else np.inf):
+                new = self.model.rollout_many(start, res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
+                if self._verify(members, mine, new, others):
+                    plans, held, cost = new, False, res.cost
+            if first:
+                starts, first = self._side_starts(mine, refs, start, None if held else plans), False
         s.group_plans = plans
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
         out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.alike else []
         own = plans[members.index(self.id)]
         return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _side_starts(self, mine: np.ndarray, refs: np.ndarray, start: np.ndarray,
+                     plans: np.ndarray | None) -> list[np.ndarray]:
+        """More initial guesses for a cluster's OCP after the one from its committed plans mine (M, T+1, 5), whose
+        checked plans are ``plans`` (None: they failed the check), for a cluster of 2 up to
+        ``controller.committed_side_starts_max`` vehicles where they brake a member whose reference (M, T, >=3) meets
+        another's head-on (:func:`head_on`; it drives less than ``SIDE_STALL_FRACTION`` of its reference's way, from
+        where it starts): every committed plan shifted sideways by the tube's radius (ramped in over the first
+        ``SIDE_RAMP_SAMPLES`` samples), all to the left and all to the right, driven at ``SIDE_START_MPS`` at least.
+        The OCP is not convex, and its solution from the committed plans is the optimum nearest to them: where two
+        vehicles drive at each other, both brake, step after step, and stop nose to nose (a forward-only vehicle
+        cannot leave that). From a start to one side the solver finds the plans in which they pass each other on
+        that side, if there are such plans within the tubes."""
+        cc = self.cfg.controller
+        if not 2 <= len(mine) <= cc.committed_side_starts_max:
+            return []
+        facing = list(head_on(refs, conflict_threshold_m(self.cfg)))
+        if not facing:
+            return []
+        if plans is not None:
+            way = np.hypot(*np.diff(np.concatenate([start[facing, None, :2], refs[facing, :, :2]], axis=1),
+                                    axis=1).transpose(2, 0, 1)).sum(axis=1)
+            driven = np.hypot(*np.diff(plans[facing, :, :2], axis=1).transpose(2, 0, 1)).sum(axis=1)
+            if not (driven < SIDE_STALL_FRACTION * way).any():
+                return []
+        ramp = np.minimum(np.arange(mine.shape[1]) / SIDE_RAMP_SAMPLES, 1.0) * cc.committed_tube_m
+        right = np.stack([np.sin(mine[:, :, YAW]), -np.cos(mine[:, :, YAW])], axis=-1) * ramp[None, :, None]
+        starts = []
+        for side in (-1.0, 1.0):  # left, right
+            warm = mine.copy()
+            warm[:, :, :2] += side * right
+            warm[:, 1:, SPEED] = np.maximum(warm[:, 1:, SPEED], SIDE_START_MPS)
+            starts.append(warm)
+        return starts
 
     def _margins(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Each pair's margin (P,) for plans a (P, T+1, 5) and b (P, k, 5): the full safety margin, or what the

@@ -139,6 +139,13 @@ class ControllerConfig:
                                     lo=0.0)
     committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
                                          lo=0.0)
+    committed_side_starts_max: int = _f(6, "vehicles", "committed: where the plans from the committed ones brake a vehicle whose "
+                                        "reference meets another's head-on, a cluster of 2 up to this many vehicles also solves "
+                                        "its OCP from two more starts, its committed plans shifted sideways (all to the left, "
+                                        "all to the right), and takes the verified plans of lowest cost; 0 or 1: off", lo=0)
+    committed_side_start_gain: float = _f(0.01, "1", "committed: a sideways start's plan replaces the committed start's only "
+                                          "if its cost is lower by more than this fraction (the same optimum found "
+                                          "again is not a new decision)", lo=0.0, hi=1.0)
     committed_front_clearance_m: float = _f(0.15, "m", "committed: where a plan ends (at rest), the point this far ahead of "
                                             "each vehicle that is not arriving keeps the safety distance from where each standing "
                                             "vehicle stands (or what its committed plan leaves of it): a forward-only vehicle "

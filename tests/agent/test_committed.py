@@ -13,6 +13,7 @@ from agent.committed import (
     clusters,
     conflict_graph,
     conflict_threshold_m,
+    head_on,
     interaction_radii_m,
     shifted_committed,
 )
@@ -21,7 +22,7 @@ from agent.protocol import ScdmpcAgent, braking_plan
 from common.config import build_config
 from common.families import family_scenario
 from common.geometry import min_distance_between_samples
-from common.model import SPEED, VehicleModel
+from common.model import SPEED, YAW, VehicleModel
 from common.nodes import Node
 from common.scenario import Scenario, formation
 from deploy.inprocess import simulate
@@ -164,19 +165,72 @@ def test_the_wait_depth_bounds_the_rounds_of_a_dense_fleet_in_closed_loop(depth,
     assert out.summary["collisions"] == 0 and out.summary["min_distance_m"] >= cfg.controller.safety_distance_m - 0.01
 
 
-def test_two_vehicles_that_start_turning_towards_each_other_reach_their_goals_and_stop_nose_to_nose_without_the_rule():
+def test_two_vehicles_that_start_turning_towards_each_other_pass_with_the_sideways_starts_and_stop_nose_to_nose_without():
     # vehicles 7 and 12 of the formation of 20, seed 6 (rounded): both face away from their goals, 0.73 m apart, and
-    # their shortest paths turn on nearly the same circle in opposite directions; CMPC reaches both goals (8.4 s); the
-    # rule (scenario.start_head_on_m, off by default: docs/results.md §27) gives the second vehicle another path
+    # their shortest paths turn on nearly the same circle in opposite directions; CMPC reaches both goals (8.4 s). From
+    # their committed plans alone, the pair's OCP brakes both, step after step; from a start shifted sideways they pass
+    # (controller.committed_side_starts_max); the start rule (scenario.start_head_on_m, off by default: docs/results.md
+    # §27) gives the second vehicle another path instead
     scenario = Scenario(area_m=(4.0, 4.0), starts=((1.795, 1.65, -1.136), (2.524, 1.662, -1.817)),
                         goals=((1.374, 3.6, np.pi / 2), (2.089, 3.6, np.pi / 2)), approach_m=0.4)
-    for rule, reached in ((1.0, True), (0.0, False)):
-        cfg = build_config({}, ["sim.duration_s=12", "sim.timing=ideal", f"scenario.start_head_on_m={rule}"])
+    for sides, rule, reached in ((CFG.controller.committed_side_starts_max, 0.0, True), (0, 1.0, True), (0, 0.0, False)):
+        cfg = build_config({}, ["sim.duration_s=12", "sim.timing=ideal", f"scenario.start_head_on_m={rule}",
+                                f"controller.committed_side_starts_max={sides}"])
         s = simulate(scenario, cfg, "scdmpc").summary
         assert s["collisions"] == 0 and s["min_distance_m"] >= cfg.controller.safety_distance_m
         assert s["reached_formation"] is reached and s["deadlocks"] == (0 if reached else 2)
         if not reached:  # nose to nose, for good: forward driving cannot undo it
             assert s["min_distance_m"] < 0.27 and s["vehicles_at_goal"] == 0
+
+
+def _line(x0: float, y0: float, yaw: float, speed: float, n: int = 15, dt: float = 0.2) -> np.ndarray:
+    t = dt * np.arange(1, n + 1)
+    return np.column_stack([x0 + speed * t * np.cos(yaw), y0 + speed * t * np.sin(yaw), np.full(n, yaw)])
+
+
+def test_references_meet_head_on_where_they_come_close_facing_each_other_at_the_same_sample():
+    within = 0.65
+    towards = [_line(0.0, 0.0, 0.0, 0.5), _line(3.0, 0.1, np.pi, 0.5)]  # meet after 3 s, 0.1 m apart
+    assert head_on(np.array(towards), within) == (0, 1)
+    assert head_on(np.array([_line(0.0, 3.0, 0.0, 0.5), *towards]), within) == (1, 2)  # the third is far away
+    assert head_on(np.array([_line(0.0, 0.0, 0.0, 0.5), _line(6.0, 0.1, np.pi, 0.5)]), within) == ()  # after the horizon
+    assert head_on(np.array([_line(0.0, 0.0, 0.0, 0.5), _line(0.0, 0.4, 0.0, 0.5)]), within) == ()  # side by side
+    assert head_on(np.array([_line(0.0, 0.0, 0.0, 0.5), _line(0.75, -0.75, np.pi / 2, 0.5)]), within) == ()  # crossing
+    assert head_on(np.array([_line(0.0, 0.0, -3.1, 0.0), _line(0.3, 0.0, 3.1, 0.0)]), within) == ()  # one heading, ±pi
+    assert head_on(np.array([_line(0.0, 0.0, -3.1, 0.0), _line(0.3, 0.0, 0.2, 0.0)]), within) == (0, 1)
+    assert head_on(np.array(towards[:1]), within) == ()
+
+
+def test_the_sideways_starts_shift_every_committed_plan_sideways_where_small_clusters_brake_head_on():
+    cfg = build_config({}, ["controller.committed_side_starts_max=3"])
+    sc = formation(4, 1, cfg)
+    agent = CommittedAgent(0, sc.paths(cfg), cfg, None)
+    rho = cfg.controller.committed_tube_m
+    t = np.arange(16)
+    for m in (1, 2, 3, 4):
+        yaw = np.linspace(-3.0, 3.0, m)[:, None] + 0.1 * t[None]
+        mine = np.zeros((m, 16, 5))
+        mine[:, :, 0], mine[:, :, 1], mine[:, :, 2] = t * 0.05, -0.3 * t, yaw
+        meeting = np.array([_line(0.0, 0.0, 0.0, 0.5), _line(3.0, 0.0, np.pi, 0.5), *(_line(0.0, 3.0 + j, 0.0, 0.5)
+                                                                                    for j in range(m - 2))])[:m]
+        start = np.zeros((m, 5))
+        start[:, :3] = [(0.0, 0.0, 0.0), (3.0, 0.0, np.pi), *((0.0, 3.0 + j, 0.0) for j in range(m - 2))][:m]
+        driving = np.concatenate([start[:, None, :3], meeting], axis=1)  # plans that follow the references
+        braking = np.repeat(driving[:, 4:5], 16, axis=1)  # plans that stand after 0.4 m of the references' 1.5 m
+        braking[:, :5] = driving[:, :5]
+        parallel = np.array([_line(0.0, j, 0.0, 0.5) for j in range(m)])
+        assert agent._side_starts(mine, parallel, start, braking) == []  # no one faces another
+        assert agent._side_starts(mine, meeting, start, driving) == []  # they drive on: nothing to decide
+        for plans in (braking, None):  # braked, or the plans from the committed start failed the check
+            starts = agent._side_starts(mine, meeting, start, plans)
+            assert len(starts) == (2 if 2 <= m <= 3 else 0)
+            for side, warm in zip((1.0, -1.0), starts):  # left, then right of the heading
+                d = warm[:, :, :2] - mine[:, :, :2]
+                lateral = -np.sin(yaw) * d[..., 0] + np.cos(yaw) * d[..., 1]  # to the left of the heading
+                along = np.cos(yaw) * d[..., 0] + np.sin(yaw) * d[..., 1]
+                assert np.allclose(along, 0.0, atol=1e-12) and np.allclose(lateral[:, 0], 0.0)
+                assert np.allclose(lateral[:, 5:], side * rho) and np.all(np.diff(side * lateral, axis=1) >= -1e-12)
+                assert np.all(warm[:, 1:, SPEED] >= 0.3) and np.array_equal(warm[:, :, YAW], mine[:, :, YAW])
 
 
 @pytest.mark.slow
@@ -263,8 +317,8 @@ def test_the_applied_plans_keep_the_safety_distance_pairwise_at_every_step(famil
 
 
 def test_the_symmetric_head_on_pair_is_resolved_every_step():
-    """Two vehicles on one line towards each other (corridor, 2): each step decided by one cluster solve,
-    no hold, and both reach their goals."""
+    """Two vehicles on one line towards each other (corridor, 2): each step decided by one cluster solve (the plans
+    from the committed ones never brake, so no sideways start is needed), no hold, and both reach their goals."""
     statuses = set()
 
     def check(step, controllers):
@@ -743,8 +797,9 @@ def test_vehicles_whose_committed_plans_meet_after_the_window_are_found_and_re_p
     assert agent._broken([0, 1, 2]) == []
 
 
-@pytest.mark.parametrize("alike_max", [0, 12])
-def test_a_cluster_solved_alike_gives_every_member_the_same_plans_with_no_message_within_the_step(alike_max):
+# alike_max 0: a seed in which the losses break pairs (seed 1 broke none once the sideways starts changed its course)
+@pytest.mark.parametrize("alike_max, seed", [(0, 3), (12, 1)])
+def test_a_cluster_solved_alike_gives_every_member_the_same_plans_with_no_message_within_the_step(alike_max, seed):
     """Ethernet 100 ms (jitter 20), 5 % loss, 8 vehicles: a leader's plans come after its members' deadline, so
     vehicles end up on plans that part only over the robust window (broken pairs). Every member of a broken group
     (``alike_max`` 0) or of any cluster (12) solves the group's OCP itself: every member got the same plans for all of
@@ -774,7 +829,7 @@ def test_a_cluster_solved_alike_gives_every_member_the_same_plans_with_no_messag
                     d = min_distance_between_samples(applied[a][1:, :2], applied[b][1:, :2])
                     assert d >= d_safe - 5e-3, (step, group, a, b, d)
 
-    s = simulate(formation(8, 1, cfg), cfg, "scdmpc", inspect=check).summary
+    s = simulate(formation(8, seed, cfg), cfg, "scdmpc", inspect=check).summary
     assert sum(n > 1 for _, _, n in groups) >= (1 if alike_max == 0 else 20), groups  # not vacuous
     assert s["collisions"] == 0 and s["min_distance_m"] >= d_safe - 0.01
 
