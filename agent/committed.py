@@ -767,24 +767,27 @@ class CommittedAgent(SingleVehicleAgent):
         refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
         start = self._plan_start(members, mine)
         fronts = self._front_distances(members, mine, slots, ocp) if ocp.front_m else None
-        plans, held, cost = mine, True, np.inf
-        starts, first = [mine], True
-        while starts:
-            res = ocp.solve(start, refs, self._weights(members), hard, starts.pop(0),
+        plans, held, cost = mine, True, np.inf  # the checked plans of least cost so far (none: hold)
+
+        def solve_from(warm: np.ndarray) -> bool:  # whether the solver converged
+            nonlocal plans, held, cost
+            res = ocp.solve(start, refs, self._weights(members), hard, warm,
                             tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                             obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
                             first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
                             front_distances_m=fronts)
             s.solver_time_ns += int(res.solve_time_s * 1e9)
             s.solves += 1
-            s.solver_failures += not res.success and first
             self.solver_effort += res.work
             if res.cost < (cost * (1.0 - cc.committed_side_start_gain) if np.isfinite(cost) else np.inf):
                 new = self.model.rollout_many(start, res.states[:, 1:, SPEED:STEER + 1], self.dt_s)
                 if self._verify(members, mine, new, others):
                     plans, held, cost = new, False, res.cost
-            if first:
-                starts, first = self._side_starts(mine, refs, start, None if held else plans), False
+            return res.success
+
+        s.solver_failures += not solve_from(mine)
+        for warm in self._side_starts(mine, refs, start, None if held else plans):
+            solve_from(warm)
         s.group_plans = plans
         depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
         out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.alike else []
