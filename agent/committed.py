@@ -764,14 +764,14 @@ class CommittedAgent(SingleVehicleAgent):
         obstacle_margins = np.zeros((len(members), len(slots)))  # no slot holds a member's plan
         for o, (_, p) in enumerate(slots):
             obstacle_margins[:, o] = self._margins(mine, np.repeat(p[None], len(members), 0))
-        refs = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members])
+        refs, weights = np.array([self.refs.trajectory(j, self.n_p, self.dt_s) for j in members]), self._weights(members)
         start = self._plan_start(members, mine)
         fronts = self._front_distances(members, mine, slots, ocp) if ocp.front_m else None
         plans, held, cost = mine, True, np.inf  # the checked plans of least cost so far (none: hold)
 
         def solve_from(warm: np.ndarray) -> bool:  # whether the solver converged
             nonlocal plans, held, cost
-            res = ocp.solve(start, refs, self._weights(members), hard, warm,
+            res = ocp.solve(start, refs, weights, hard, warm,
                             tube=(mine[:, 1:, :2], cc.committed_tube_m), stop_at_end=True, pair_margins_m=pair_margins,
                             obstacle_margins_m=obstacle_margins.reshape(len(members), len(slots)),
                             first_inputs=mine[:, 1, SPEED:STEER + 1], window_margins_m=window,
