@@ -149,6 +149,18 @@ def head_on(refs: np.ndarray, within_m: float) -> tuple[int, ...]:
     return tuple(sorted({*a[meet].tolist(), *b[meet].tolist()}))
 
 
+def ahead_of_each_other(poses: np.ndarray, within_m: float) -> tuple[int, ...]:
+    """The indices of the poses (M, >=3: x, y, yaw) closer than within_m to another that each lies ahead of the
+    other (within 90 degrees of its heading): forward-only vehicles in each other's way."""
+    a, b = _pairs(len(poses))
+    d = poses[b, :2] - poses[a, :2]
+    close = np.hypot(d[:, 0], d[:, 1]) < within_m
+    fwd_a = d[:, 0] * np.cos(poses[a, 2]) + d[:, 1] * np.sin(poses[a, 2]) > 0
+    fwd_b = -d[:, 0] * np.cos(poses[b, 2]) - d[:, 1] * np.sin(poses[b, 2]) > 0
+    meet = close & fwd_a & fwd_b
+    return tuple(sorted({*a[meet].tolist(), *b[meet].tolist()}))
+
+
 def conflict_graph(plans: dict[int, np.ndarray], threshold_m: float) -> dict[int, tuple[int, ...]]:
     """Adjacency {vehicle: conflicting vehicles} of plans {vehicle: (T+1, >=2)} that come closer than
     the threshold (between the samples too)."""
@@ -799,8 +811,8 @@ class CommittedAgent(SingleVehicleAgent):
         """More initial guesses for a cluster's OCP after the one from its committed plans mine (M, T+1, 5), whose
         checked plans are ``plans`` (None: they failed the check), for a cluster of 2 up to
         ``controller.committed_side_starts_max`` vehicles where they brake a member whose reference (M, T, >=3) meets
-        another's head-on (:func:`head_on`; it drives less than ``SIDE_STALL_FRACTION`` of its reference's way, from
-        where it starts): every committed plan shifted sideways by the tube's radius (ramped in over the first
+        another's head-on (:func:`head_on`), or that starts in another's way (:func:`ahead_of_each_other`; it drives
+        less than ``SIDE_STALL_FRACTION`` of its reference's way, from where it starts): every committed plan shifted sideways by the tube's radius (ramped in over the first
         ``SIDE_RAMP_SAMPLES`` samples), all to the left and all to the right, driven at ``SIDE_START_MPS`` at least.
         The OCP is not convex, and its solution from the committed plans is the optimum nearest to them: where two
         vehicles drive at each other, both brake, step after step, and stop nose to nose (a forward-only vehicle
@@ -809,7 +821,8 @@ class CommittedAgent(SingleVehicleAgent):
         cc = self.cfg.controller
         if not 2 <= len(mine) <= cc.committed_side_starts_max:
             return []
-        facing = list(head_on(refs, conflict_threshold_m(self.cfg)))
+        near_m = conflict_threshold_m(self.cfg)
+        facing = sorted({*head_on(refs, near_m), *ahead_of_each_other(start, near_m)})
         if not facing:
             return []
         if plans is not None:

@@ -140,7 +140,8 @@ class ControllerConfig:
     committed_arrival_weight: float = _f(10.0, "1", "... and its terms weigh this much in its cluster's cost (the others: 1)",
                                          lo=0.0)
     committed_side_starts_max: int = _f(6, "vehicles", "committed: where the plans from the committed ones brake a vehicle whose "
-                                        "reference meets another's head-on, a cluster of 2 up to this many vehicles also solves "
+                                        "reference meets another's head-on, or that starts in another's way (each ahead of "
+                                        "the other, closer than the conflict threshold), a cluster of 2 up to this many vehicles also solves "
                                         "its OCP from two more starts, its committed plans shifted sideways (all to the left, "
                                         "all to the right), and takes the verified plans of lowest cost; 0 or 1: off", lo=0)
     committed_side_start_gain: float = _f(0.01, "1", "committed: a sideways start's plan replaces the committed start's only "

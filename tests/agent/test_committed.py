@@ -9,6 +9,7 @@ from agent.committed import (
     AlikeGate,
     CommitInfo,
     CommittedAgent,
+    ahead_of_each_other,
     cluster_schedule,
     clusters,
     conflict_graph,
@@ -199,6 +200,19 @@ def test_references_meet_head_on_where_they_come_close_facing_each_other_at_the_
     assert head_on(np.array([_line(0.0, 0.0, -3.1, 0.0), _line(0.3, 0.0, 3.1, 0.0)]), within) == ()  # one heading, ±pi
     assert head_on(np.array([_line(0.0, 0.0, -3.1, 0.0), _line(0.3, 0.0, 0.2, 0.0)]), within) == (0, 1)
     assert head_on(np.array(towards[:1]), within) == ()
+
+
+def test_vehicles_are_in_each_others_way_where_each_lies_ahead_of_the_other_and_they_are_close():
+    within = 0.65
+    # vehicles 14 and 15 of the formation of 16, seed 4, where they stopped: 107 degrees apart, each ahead of the other
+    knot = np.array([[1.27, 1.50, 1.83], [1.06, 1.64, -0.03]])
+    assert ahead_of_each_other(knot, within) == (0, 1)
+    assert ahead_of_each_other(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, np.pi]]), within) == (0, 1)  # nose to nose
+    assert ahead_of_each_other(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]), within) == ()  # one behind the other
+    assert ahead_of_each_other(np.array([[0.0, 0.0, np.pi], [0.5, 0.0, 0.0]]), within) == ()  # back to back
+    assert ahead_of_each_other(np.array([[0.0, 0.0, 0.0], [0.7, 0.0, np.pi]]), within) == ()  # too far apart
+    assert ahead_of_each_other(np.array([[5.0, 5.0, 0.0], *knot]), within) == (1, 2)
+    assert ahead_of_each_other(knot[:1], within) == ()
 
 
 def test_the_sideways_starts_shift_every_committed_plan_sideways_where_small_clusters_brake_head_on():
