@@ -812,8 +812,9 @@ class CommittedAgent(SingleVehicleAgent):
         checked plans are ``plans`` (None: they failed the check), for a cluster of 2 up to
         ``controller.committed_side_starts_max`` vehicles where they brake a member whose reference (M, T, >=3) meets
         another's head-on (:func:`head_on`), or that starts in another's way (:func:`ahead_of_each_other`; it drives
-        less than ``SIDE_STALL_FRACTION`` of its reference's way, from where it starts): every committed plan shifted sideways by the tube's radius (ramped in over the first
-        ``SIDE_RAMP_SAMPLES`` samples), all to the left and all to the right, driven at ``SIDE_START_MPS`` at least.
+        less than ``SIDE_STALL_FRACTION`` of its reference's way, from where it starts): every committed plan shifted
+        sideways by the tube's radius (ramped in over the first ``SIDE_RAMP_SAMPLES`` samples), all to the left and all
+        to the right, driven at ``SIDE_START_MPS`` at least.
         The OCP is not convex, and its solution from the committed plans is the optimum nearest to them: where two
         vehicles drive at each other, both brake, step after step, and stop nose to nose (a forward-only vehicle
         cannot leave that). From a start to one side the solver finds the plans in which they pass each other on

@@ -141,9 +141,10 @@ class ControllerConfig:
                                          lo=0.0)
     committed_side_starts_max: int = _f(6, "vehicles", "committed: where the plans from the committed ones brake a vehicle whose "
                                         "reference meets another's head-on, or that starts in another's way (each ahead of "
-                                        "the other, closer than the conflict threshold), a cluster of 2 up to this many vehicles also solves "
-                                        "its OCP from two more starts, its committed plans shifted sideways (all to the left, "
-                                        "all to the right), and takes the verified plans of lowest cost; 0 or 1: off", lo=0)
+                                        "the other, closer than the conflict threshold), a cluster of 2 up to this many "
+                                        "vehicles also solves its OCP from two more starts, its committed plans shifted "
+                                        "sideways (all to the left, all to the right), and takes the verified plans of lowest "
+                                        "cost; 0 or 1: off", lo=0)
     committed_side_start_gain: float = _f(0.01, "1", "committed: a sideways start's plan replaces the committed start's only "
                                           "if its cost is lower by more than this fraction (the same optimum found "
                                           "again is not a new decision)", lo=0.0, hi=1.0)
