@@ -79,7 +79,7 @@ from agent.controller import Status, StepResult, plan_command, states_at_step
 from agent.ocp import FAR_AWAY_M, MultiVehicleOcp
 from agent.protocol import SingleVehicleAgent, SolverBank, braking_plan
 from common.config import Config
-from common.geometry import min_distances_between_samples
+from common.geometry import min_distances_between_samples, polyline_lengths
 from common.messages import (
     PHASE_ASK_PLANS,
     PHASE_CLUSTER,
@@ -827,9 +827,8 @@ class CommittedAgent(SingleVehicleAgent):
         if not facing:
             return []
         if plans is not None:
-            way = np.hypot(*np.diff(np.concatenate([start[facing, None, :2], refs[facing, :, :2]], axis=1),
-                                    axis=1).transpose(2, 0, 1)).sum(axis=1)
-            driven = np.hypot(*np.diff(plans[facing, :, :2], axis=1).transpose(2, 0, 1)).sum(axis=1)
+            way = polyline_lengths(np.concatenate([start[facing, None, :2], refs[facing, :, :2]], axis=1))
+            driven = polyline_lengths(plans[facing, :, :2])
             if not (driven < SIDE_STALL_FRACTION * way).any():
                 return []
         ramp = np.minimum(np.arange(mine.shape[1]) / SIDE_RAMP_SAMPLES, 1.0) * cc.committed_tube_m

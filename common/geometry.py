@@ -55,6 +55,12 @@ def colliding_pairs(poses: np.ndarray, length_m: float, width_m: float, offset_m
     return pairs
 
 
+def polyline_lengths(xy: np.ndarray) -> np.ndarray:
+    """The lengths (M,) [m] of polylines xy (M, K, 2)."""
+    step = np.diff(xy, axis=1)
+    return np.hypot(step[..., 0], step[..., 1]).sum(axis=1)
+
+
 def min_distance_between_samples(a: np.ndarray, b: np.ndarray) -> float:
     """Smallest distance of two points moving linearly between matching samples a (T, 2), b (T, 2).
 

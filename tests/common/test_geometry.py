@@ -13,6 +13,7 @@ from common.geometry import (
     footprint_corners,
     min_distance_between_samples,
     min_distances_between_samples,
+    polyline_lengths,
     rectangles_overlap,
 )
 
@@ -73,3 +74,10 @@ def test_closer_than_is_the_hypot_comparison_exactly_also_at_the_limit(n, m, lim
     b[-1] = a[-1] + [0.6 * limit, 0.8 * limit]
     want = np.hypot(*(a[:, None] - b[None]).transpose(2, 0, 1)) < limit
     assert np.array_equal(closer_than(a, b, limit), want)
+
+
+def test_polyline_lengths_sum_the_segments():
+    square = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.0, 0.0]]
+    diagonal = [[0.0, 0.0], [3.0, 4.0], [3.0, 4.0], [0.0, 0.0], [0.0, 0.0]]  # standing still adds nothing
+    assert np.allclose(polyline_lengths(np.array([square, diagonal])), [4.0, 10.0])
+    assert polyline_lengths(np.zeros((2, 1, 2))).tolist() == [0.0, 0.0]  # one point: no length
