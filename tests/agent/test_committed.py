@@ -507,16 +507,14 @@ def test_any_member_may_stay_on_its_committed_plan_over_the_window(family, n):
     assert checked and min(checked) < d_safe + 0.1  # not vacuous: members came close
 
 
-def _timed(family: str, n: int, seconds: float, *overrides: str) -> dict:
+def _timed(family: str, n: int, seconds: float, *overrides: str, seed: int = 1) -> dict:
     cfg = build_config({}, [f"sim.duration_s={seconds}", *overrides])
-    return simulate(family_scenario(family, n, 1, cfg), cfg, "scdmpc").summary
+    return simulate(family_scenario(family, n, seed, cfg), cfg, "scdmpc").summary
 
 
-@pytest.mark.parametrize("cut_ms", [15, 60, 120])
-def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cut_ms):
-    """From step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its commands
-    still do): members wait for its plans in vain, the others miss its commits. They keep their committed
-    plans; nobody comes closer than the safety distance."""
+def _cut_agent_0(monkeypatch, cut_ms: int, seed: int = 1) -> dict:
+    """Swap of 4, 12 s: from step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its
+    commands still do); the run's summary."""
     from lab_sim.core import Delivery, Dropped, Relay
 
     real = Relay.fabric
@@ -529,9 +527,28 @@ def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cu
         return [Dropped(d.link, d.src, d.dst, d.payload, d.sent_ns, "eth") if isinstance(d, Delivery) else d for d in out]
 
     monkeypatch.setattr(Relay, "fabric", fabric)
-    s = _timed("swap", 4, 12, "network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10")
+    return _timed("swap", 4, 12, "network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10",
+                  seed=seed)
+
+
+@pytest.mark.parametrize("cut_ms", [15, 60, 120])
+def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cut_ms):
+    """From step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its commands
+    still do): members wait for its plans in vain, the others miss its commits. They keep their committed
+    plans; nobody comes closer than the safety distance."""
+    s = _cut_agent_0(monkeypatch, cut_ms)
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
     assert s["deadline_misses"] > 0  # not vacuous: the others did wait for agent 0
+
+
+@pytest.mark.xfail(strict=True, reason="known defect (docs/results.md §30): agent 0's vehicle follows plans it committed "
+                                       "after the cut, which the others never receive; 8 of 10 seeds collide")
+@pytest.mark.parametrize("seed", [3, 7])
+def test_a_neighbours_messages_stopping_mid_step_in_other_swaps_costs_no_safety(monkeypatch, seed):
+    """The cut of the test above (60 ms into step 5) in other swaps of 4: on f64a62b vehicles 0 and 3 come 0.053 m
+    close (seed 3) and 0.154 m (seed 7). Strict: once the defect is mended this fails, and the mark must go."""
+    s = _cut_agent_0(monkeypatch, 60, seed)
+    assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
 
 
 def test_delays_longer_than_the_period_cost_no_safety():
