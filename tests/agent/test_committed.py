@@ -545,8 +545,9 @@ def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cu
                                        "after the cut, which the others never receive; 8 of 10 seeds collide")
 @pytest.mark.parametrize("seed", [3, 7])
 def test_a_neighbours_messages_stopping_mid_step_in_other_swaps_costs_no_safety(monkeypatch, seed):
-    """The cut of the test above (60 ms into step 5) in other swaps of 4: on f64a62b vehicles 0 and 3 come 0.053 m
-    close (seed 3) and 0.154 m (seed 7). Strict: once the defect is mended this fails, and the mark must go."""
+    """The cut of the test above (60 ms into step 5) in other swaps of 4: on f64a62b the closest vehicles come 0.053 m
+    (seed 3: vehicles 0 and 3) and 0.154 m (seed 7) close. Strict: once the defect is mended this fails, and the mark
+    must go."""
     s = _cut_agent_0(monkeypatch, 60, seed)
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
 
