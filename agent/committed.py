@@ -57,7 +57,10 @@ so any vehicle may end up on its committed plan; after a message waited for in v
 did not take effect, the conflict component *takes turns* (``turns_until`` in the commits): one colour
 class of its conflict graph re-plans per step, each vehicle alone against every plan in force. A commit of the
 previous step that has not come when a step begins is asked for again (``PHASE_RESEND``) and answered at once
-(``PHASE_RESENT``): a lost commit costs a round trip, not the step.
+(``PHASE_RESENT``): a lost commit costs a round trip, not the step. The commit of the previous step of a vehicle that
+follows an older command is waited for as well (:meth:`CommittedAgent._unsettled`; an agent that skipped the step says it
+has none), and an agent asked again for its commit keeps its own new plan clear of the asker's committed plan
+(:meth:`CommittedAgent._heard`): the asker may not hear it, and then keeps that plan.
 
 Expected outcomes are status values: ``ok`` (a new plan), ``at goal``, ``turn`` (taking turns, not mine),
 ``hold`` (the cluster kept its
@@ -392,6 +395,9 @@ class CommittedAgent(SingleVehicleAgent):
         self.alike_ready = True
         self._early: dict[int, list[PlanMessage]] = {}
         self._resent: set[tuple[int, int]] = set()  # (requester, step) of the commits of mine sent again
+        self._asked: dict[int, int] = {}  # requester -> the latest step of mine whose commit it asked for again
+        self._no_commit: set[tuple[int, int]] = set()  # (vehicle, step): its agent said it made no commit of that step
+        self._unanswered: list[PlanMessage] = []  # requests for a commit of a step of mine not over when they came
 
     # -- the Controller interface -----------------------------------------------------------
     def neighbours_at(self, states_msg: VehicleStates) -> tuple[int, ...]:
@@ -414,7 +420,10 @@ class CommittedAgent(SingleVehicleAgent):
             self.receive(msg)
         self._early = {k: v for k, v in self._early.items() if k > self.s.step}
         self.s.compute_ns += self.solvers.work_clock_ns() - t0
-        return self._requests() + self.advance()
+        asks, self._unanswered = self._unanswered, []
+        answers = [m for ask in asks if ask.step < self.s.step for m in self._resend(ask)]
+        self._unanswered = [ask for ask in asks if ask.step >= self.s.step]
+        return answers + self._requests() + self.advance()
 
     def receive(self, msg: PlanMessage) -> list[PlanMessage]:
         """Keep a commit (or one sent again) or the leader's plans (any order); messages of later steps wait for
@@ -437,6 +446,11 @@ class CommittedAgent(SingleVehicleAgent):
             if s is not None and msg.step == s.step and self.id in msg.vehicle_ids.tolist() \
                     and len(msg.plans) == len(msg.vehicle_ids):
                 s.plans_msg = msg
+            return []
+        if msg.phase == PHASE_RESENT and len(msg.plans) == 0:  # its sender made no commit of that step
+            self._no_commit = {k for k in self._no_commit if k[1] >= msg.step - self.n_p} | {(msg.sender, msg.step)}
+            if s is not None and msg.sender in s.missing and self.result is None:
+                self._classify()
             return []
         if len(msg.plans) != 1:
             return []
@@ -470,9 +484,8 @@ class CommittedAgent(SingleVehicleAgent):
             out = self._lead()
         else:
             msg = s.plans_msg
-            ids = msg.vehicle_ids.tolist()
-            plan = np.asarray(msg.plans[ids.index(self.id)], dtype=float)
-            out = self._decide(plan, "hold" if msg.infeasible else "ok", held=msg.infeasible, depth=msg.round + 1)
+            plan, held = self._heard(msg.vehicle_ids.tolist(), np.asarray(msg.plans, dtype=float), msg.infeasible)
+            out = self._decide(plan, "hold" if held else "ok", held=held, depth=msg.round + 1)
         s.compute_ns += self.solvers.work_clock_ns() - t0
         self._stamp_time()
         return out
@@ -515,9 +528,11 @@ class CommittedAgent(SingleVehicleAgent):
         """Ask every vehicle whose commit of the previous step I miss to send it again (``PHASE_RESEND``, in
         ``controller.committed_resend_copies`` copies): a lost commit then costs one Ethernet round trip, not the wait
         until the deadline. (A late commit comes anyway; its sender has nothing to answer before it commits.) The
-        commit of an older command that a vehicle still follows is not asked for: it is waited for."""
+        commit of an older command that a vehicle still follows is not asked for: it is waited for; the commit of the
+        previous step of such a vehicle is (:meth:`_unsettled`)."""
         s = self.s
-        return [m for q in s.missing if s.command_step(q) == s.step - 1 for m in self._ask(PHASE_RESEND, s.step - 1, q)]
+        return [m for q in s.missing if s.command_step(q) == s.step - 1 or s.command_step(q) in self._plans.get(q, {})
+                for m in self._ask(PHASE_RESEND, s.step - 1, q)]
 
     def _ask(self, phase: int, step: int, other: int) -> list[PlanMessage]:
         """A request (no plans) of ``phase`` about ``step`` to ``other`` alone, in ``committed_resend_copies`` copies."""
@@ -528,12 +543,28 @@ class CommittedAgent(SingleVehicleAgent):
 
     def _resend(self, msg: PlanMessage) -> list[PlanMessage]:
         """Answer a request for my commit of ``msg.step`` (``PHASE_RESENT``, to the requester, in copies): once per
-        requester and step (the request comes in copies too), and only a commit I made."""
+        requester and step (the request comes in copies too), with the commit I made, or, for a step of mine that is
+        over and that I made none of, with no plan (it was skipped); a request for a step not over yet is answered
+        when my next step begins. Every request also marks its sender as one that may not hear me (:meth:`_heard`)."""
         plan = self._plans.get(self.id, {}).get(msg.step)
         asked = (msg.sender, msg.step)
-        if plan is None or self.id not in msg.vehicle_ids.tolist() or asked in self._resent:
+        if self.id not in msg.vehicle_ids.tolist():
+            return []
+        if self.s is not None and msg.step <= self.s.step:  # a commit I can have made: the asker lacks it
+            self._asked[msg.sender] = max(self._asked.get(msg.sender, msg.step), msg.step)
+        if asked in self._resent:
+            return []
+        if plan is None and (self.s is None or msg.step >= self.s.step):
+            # a commit of my step under way, or of one to come: it comes when I decide; or, if I skip that step, the
+            # answer that there is none, when my next step begins
+            self._unanswered = [m for m in self._unanswered if (m.sender, m.step) != asked] + [msg]
             return []
         self._resent = {a for a in self._resent if a[1] > msg.step - self.n_p} | {asked}
+        if plan is None:  # a step of mine that is over and that I made no commit of (its state list did not come)
+            none = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
+                               vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
+                               plans=np.zeros((0, self.n_p + 1, 5)), final=True)
+            return [none] * self.cfg.controller.committed_resend_copies
         info = self._turns[self.id][msg.step]
         answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
@@ -601,7 +632,7 @@ class CommittedAgent(SingleVehicleAgent):
                 s.committed[q] = braking_plan(s.states[q], self.model, self.n_p, self.dt_s)
                 continue
             prev = self._plans.get(q, {}).get(c)
-            if prev is None:
+            if prev is None or self._unsettled(q):
                 missing.append(q)
                 continue
             plan = shifted_committed(prev, s.step - c)  # the plan of the command it follows, shifted to now
@@ -629,10 +660,11 @@ class CommittedAgent(SingleVehicleAgent):
         if s.turns_until >= s.step and len(component) > 1:
             s.cluster, s.higher, s.alike = (self.id,), (), False
             broken = self._broken(component)
-            if broken and s.step % 2 == 0:
+            if broken and (s.step % 2 == 0 or self._urgent(broken)):
                 # vehicles whose committed plans break d_safe later in the horizon (one on its new plan, the other's
-                # command lost) re-plan every other step, in turn by id, each with those it is broken with as one
-                # cluster (alone, against the other's plan running into it, neither had a feasible plan)
+                # command lost) re-plan every other step (every step once a break is near: _urgent), in turn by id,
+                # each with those it is broken with as one cluster (alone, against the other's plan running into it,
+                # neither had a feasible plan)
                 vehicles = sorted({v for pair in broken for v in pair})
                 group = self._broken_group(vehicles[s.step // 2 % len(vehicles)], broken)
                 s.moving = self.id in group
@@ -703,6 +735,29 @@ class CommittedAgent(SingleVehicleAgent):
             (min_distances_between_samples(a[:, 2:], b[:, 2:]) < d)
         return [pair for pair, c in zip(pairs, broken) if c]
 
+    def _unsettled(self, q: int) -> bool:
+        """Vehicle q (not mine) follows an older command than the previous step's, and its commit of the previous step
+        has not come, nor word that it made none: that commit says whether its cluster agreed (:meth:`_not_taken`,
+        whether the component takes turns), so it is waited for, and asked for, as a missing one: every agent decides
+        on the same data. (Not waited for, a late one split a component: the agents without it planned a cluster with
+        that vehicle as a member, which took turns.)"""
+        s = self.s
+        return q != self.id and bool(s.controlled[q]) and s.command_step(q) < s.step - 1 \
+            and s.step - 1 not in self._plans.get(q, {}) and (q, s.step - 1) not in self._no_commit
+
+    def _urgent(self, broken: list[tuple[int, int]]) -> bool:
+        """Some broken pair's committed plans come closer than d_safe (at the samples) within
+        ``controller.committed_robust_steps`` + 2 periods: a step later the break would be one sample from the window,
+        over which every new plan of the pair must keep d_safe from the other's committed plan, which no plan near
+        theirs does once the break is inside. Such a pair re-plans now, not only in the broken pairs' turn (every
+        other step): left for the next one, its joint plans failed the check in every step after, and the vehicles
+        came 0.105 m close (crossing of 8, 20 % loss on both links, seed 4; docs/results.md §31)."""
+        s, d = self.s, self.cfg.controller.safety_distance_m - SAFETY_SLACK_M
+        a = np.array([s.committed[x][:, :2] for x, _ in broken])
+        b = np.array([s.committed[y][:, :2] for _, y in broken])
+        soon = self.cfg.controller.committed_robust_steps + 3
+        return bool((np.hypot(*(a[:, :soon] - b[:, :soon]).transpose(2, 0, 1)) < d).any())
+
     def _not_taken(self, q: int) -> bool:
         """Vehicle q committed a new plan in the previous step, and the state list says it follows an older
         command whose plan differs (a hold or a turn not taken changes nothing)."""
@@ -747,9 +802,20 @@ class CommittedAgent(SingleVehicleAgent):
 
     def _lead(self) -> list[PlanMessage]:
         """Solve the cluster's OCP, check it, send the members their plans and commit mine."""
-        s, cc = self.s, self.cfg.controller
+        s = self.s
         members = list(s.cluster)
-        others = self._constraints()
+        plans, held = self._solve(members, self._constraints())
+        s.group_plans = plans
+        depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
+        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.alike else []
+        own, held = self._heard(members, plans, held)
+        return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+
+    def _solve(self, members: list[int], others: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, bool]:
+        """The OCP of ``members`` (my cluster, or me alone) against the plans ``others`` ((vehicle, plan) pairs, each
+        for every member but the vehicle itself): the checked plans (M, T+1, 5) of least cost, or the committed ones
+        and True (held) if none passed the check."""
+        s, cc = self.s, self.cfg.controller
         mine = np.array([s.committed[j] for j in members])  # (M, T+1, 5)
 
         def relevant(q: int) -> bool:  # the plan can come near a member's new plan
@@ -763,7 +829,7 @@ class CommittedAgent(SingleVehicleAgent):
 
         # my members' committed plans over the window are the OCP's own window constraints, not slots
         near = sorted((nearest(q, p), e) for e, (q, p) in enumerate(others)
-                      if relevant(q) and q not in s.cluster)[:cc.committed_slots]
+                      if relevant(q) and q not in members)[:cc.committed_slots]
         slots = [others[e] for _, e in near]
         hard = np.full((len(slots), self.n_p, 2), FAR_AWAY_M)  # a plan cut to a window: far away after it
         for o, (_, p) in enumerate(slots):
@@ -800,11 +866,37 @@ class CommittedAgent(SingleVehicleAgent):
         s.solver_failures += not solve_from(mine)
         for warm in self._side_starts(mine, refs, start, None if held else plans):
             solve_from(warm)
-        s.group_plans = plans
-        depth = 1 + max((s.inbox[q].round for q in s.higher), default=-1)
-        out = self._cluster_message(members, plans, held, depth) if len(members) > 1 and not s.alike else []
-        own = plans[members.index(self.id)]
-        return out + self._decide(own, "hold" if held else "ok", held=held, depth=depth)
+        return plans, held
+
+    def _unheard_by(self) -> set[int]:
+        """The vehicles that asked me for my commit of the previous step or the one before (``PHASE_RESEND``): my
+        messages may not reach them, and one that lacks my commit keeps its committed plan (it waits for mine in vain)."""
+        return {q for q, step in self._asked.items() if step >= self.s.step - 2}
+
+    def _heard(self, members: list[int], plans: np.ndarray, held: bool) -> tuple[np.ndarray, bool]:
+        """My plan of my cluster's plans (M, T+1, 5) (``held``: they are the committed ones), and whether it is held,
+        where members may not have heard me (:meth:`_unheard_by`). Such a member keeps its committed plan, as far as I
+        can tell: my plan must keep the safety distance from that over the whole horizon, not only over the window
+        (and from its new plan over the window, in case it heard me after all). If mine does not, I plan alone, with
+        every other member's plan of the cluster and committed plan the other way round, and hold if that fails too:
+        the members that heard me follow their plans of the cluster, which my plan then keeps clear of."""
+        s = self.s
+        me = members.index(self.id)
+        unheard = [a for a, q in enumerate(members) if q in self._unheard_by() and q in s.committed and a != me]
+        if not unheard or self._keep_apart(np.repeat(plans[me:me + 1], len(unheard), 0),
+                                           np.array([s.committed[members[a]] for a in unheard])):
+            return plans[me], held
+        k = self.cfg.controller.committed_robust_steps + 1
+        others = [(q, c) for q, c in s.committed.items() if q not in members]
+        others += [(q, np.asarray(s.inbox[q].plans[0], dtype=float)) for q in s.higher]
+        others += [(q, s.committed[q][:k]) for q in s.higher]
+        for a, q in enumerate(members):
+            if a != me:
+                committed = s.committed.get(q, plans[a])  # a member I know no committed plan of: it follows the cluster's
+                expected, alternative = (committed, plans[a]) if a in unheard else (plans[a], committed)
+                others += [(q, expected), (q, alternative[:k])]
+        alone, held_alone = self._solve([self.id], others)
+        return alone[0], held_alone
 
     def _side_starts(self, mine: np.ndarray, refs: np.ndarray, start: np.ndarray,
                      plans: np.ndarray | None) -> list[np.ndarray]:

@@ -19,7 +19,8 @@ PHASE_ABORT = 2  # the sender gave up this step; receivers fall back too
 PHASE_CLUSTER = 4  # committed variant: a cluster leader's plans (aligned with vehicle_ids, its members) for this step
 PHASE_COMMIT = 3  # committed variant: the plan the sender applies this step (plans[0]); round: its depth in the priority order
 PHASE_RESEND = 5  # committed variant: the sender did not get the other vehicle of vehicle_ids' commit of ``step``; no plans
-PHASE_RESENT = 6  # committed variant: a commit of ``step`` sent again, to the agent that asked for it (PHASE_RESEND)
+PHASE_RESENT = 6  # committed variant: a commit of ``step`` sent again, to the agent that asked for it (PHASE_RESEND); no plans:
+#   the sender made no commit of that step (it skipped it: its state list did not come)
 PHASE_ASK_PLANS = 7  # committed variant: the sender, a member, got its leader's (the other of vehicle_ids) commit of ``step`` and not its plans
 PHASE_PLANS_RESENT = 8  # committed variant: a leader's plans of ``step`` sent again to a member that asked (PHASE_ASK_PLANS):
 #   vehicle_ids the leader and that member, plans theirs (aligned)

@@ -449,6 +449,24 @@ def test_a_late_commit_of_the_previous_step_is_waited_for_and_used_and_an_early_
     _assert_same(decided["late"], decided["in order"])
 
 
+@pytest.mark.parametrize("break_sample, urgent", [(4, True), (6, True), (7, False), (14, False)])
+def test_a_broken_pair_is_urgent_once_its_break_would_enter_the_window_in_the_next_step(break_sample, urgent):
+    """Two committed plans, one standing, the other driving straight at it at 0.2 m per sample: they come closer than
+    d_safe first at ``break_sample``. Urgent (re-planned in this step, not only in the broken pairs' turn) where that is
+    within committed_robust_steps + 2 samples (4 + 2 = 6; in the next step it would be at sample 5, one past the window
+    of samples 0..4 that every new plan of the pair keeps d_safe over against the other's committed plan)."""
+    a0, _, _, _ = _after_step_zero(True)
+    t = CFG.controller.horizon_steps + 1
+    d_safe = CFG.controller.safety_distance_m
+    standing = np.zeros((t, 5))
+    driving = np.zeros((t, 5))
+    # at sample k it is d_safe - 0.01 + 0.2 (break_sample - k) away, and stops there (it would pass through otherwise)
+    driving[:, 0] = d_safe - 0.01 + 0.2 * np.maximum(break_sample - np.arange(t), 0)
+    a0.s.committed = {0: standing, 1: driving}
+    assert a0._urgent([(0, 1)]) == urgent
+    assert CFG.controller.committed_robust_steps == 4
+
+
 def test_a_lost_commit_of_the_previous_step_is_asked_for_again_and_its_answer_used_as_the_commit():
     """Agent 1 lost agent 0's commit of step 0: at step 1 it asks agent 0 for it (PHASE_RESEND), agent 0 answers
     once per request with the commit it made (PHASE_RESENT, in copies, to agent 1 only), and agent 1 decides as
@@ -469,6 +487,13 @@ def test_a_lost_commit_of_the_previous_step_is_asked_for_again_and_its_answer_us
             assert all(m.step == 0 and m.vehicle_ids.tolist() == [0, 1] and len(m.plans) == 0 for m in asks)
             answers = _relay(a0.receive(asks[0]))
             assert _relay(a0.receive(asks[1])) == [] and a0.receive(replace(asks[0], step=5)) == []
+            # the asker may not hear agent 0 (its plans must keep clear of the asker's committed plan) for two steps
+            assert a0._unheard_by() == {1} and a0.receive(replace(asks[0], vehicle_ids=np.array([1, 2]))) == []
+            assert a0._asked == {1: 0}  # not the request for a commit of a step to come
+            s0 = a0.s
+            a0.s = replace(s0, step=3)
+            assert a0._unheard_by() == set()
+            a0.s = s0
             assert len(answers) == CFG.controller.committed_resend_copies
             assert all(m.phase == PHASE_RESENT and m.vehicle_ids.tolist() == [0, 1] for m in answers)
             assert np.array_equal(answers[0].plans[0], m0[0].plans[0])
@@ -512,9 +537,9 @@ def _timed(family: str, n: int, seconds: float, *overrides: str, seed: int = 1) 
     return simulate(family_scenario(family, n, seed, cfg), cfg, "scdmpc").summary
 
 
-def _cut_agent_0(monkeypatch, cut_ms: int, seed: int = 1) -> dict:
-    """Swap of 4, 12 s: from step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its
-    commands still do); the run's summary."""
+def _cut(monkeypatch, cut_ms: int, seed: int = 1, family: str = "swap", n: int = 4, agent: int = 0) -> dict:
+    """``family`` of ``n`` (12 s, 15 s for more than 4): from step 5, ``cut_ms`` into the step, nothing ``agent`` sends
+    over Ethernet arrives (its commands still do); the run's summary."""
     from lab_sim.core import Delivery, Dropped, Relay
 
     real = Relay.fabric
@@ -522,13 +547,13 @@ def _cut_agent_0(monkeypatch, cut_ms: int, seed: int = 1) -> dict:
 
     def fabric(self, src, vehicle_ids, n, payload, sent_ns, now_ns):
         out = real(self, src, vehicle_ids, n, payload, sent_ns, now_ns)
-        if src != 0 or sent_ns < cut_ns:
+        if src != agent or sent_ns < cut_ns:
             return out
         return [Dropped(d.link, d.src, d.dst, d.payload, d.sent_ns, "eth") if isinstance(d, Delivery) else d for d in out]
 
     monkeypatch.setattr(Relay, "fabric", fabric)
-    return _timed("swap", 4, 12, "network.eth.delay_ms=20", "network.eth.jitter_ms=4", "network.wifi.delay_ms=10",
-                  seed=seed)
+    return _timed(family, n, 12 if n <= 4 else 15, "network.eth.delay_ms=20", "network.eth.jitter_ms=4",
+                  "network.wifi.delay_ms=10", seed=seed)
 
 
 @pytest.mark.parametrize("cut_ms", [15, 60, 120])
@@ -536,20 +561,32 @@ def test_a_neighbours_messages_stopping_mid_step_costs_no_safety(monkeypatch, cu
     """From step 5, ``cut_ms`` into the step, nothing agent 0 sends over Ethernet arrives (its commands
     still do): members wait for its plans in vain, the others miss its commits. They keep their committed
     plans; nobody comes closer than the safety distance."""
-    s = _cut_agent_0(monkeypatch, cut_ms)
+    s = _cut(monkeypatch, cut_ms)
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
     assert s["deadline_misses"] > 0  # not vacuous: the others did wait for agent 0
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (docs/results.md §30): agent 0's vehicle follows plans it committed "
-                                       "after the cut, which the others never receive; 8 of 10 seeds collide")
-@pytest.mark.parametrize("seed", [3, 7])
-def test_a_neighbours_messages_stopping_mid_step_in_other_swaps_costs_no_safety(monkeypatch, seed):
-    """The cut of the test above (60 ms into step 5) in other swaps of 4: on f64a62b the closest vehicles come 0.053 m
-    (seed 3: vehicles 0 and 3) and 0.154 m (seed 7) close. Strict: once the defect is mended this fails, and the mark
-    must go."""
-    s = _cut_agent_0(monkeypatch, 60, seed)
+@pytest.mark.parametrize("family, n, seed", [("swap", 4, 3), ("swap", 4, 7), ("swap", 8, 1)])
+def test_an_agent_whose_messages_stop_for_good_plans_clear_of_the_plans_the_others_keep(monkeypatch, family, n, seed):
+    """The cut of the test above (60 ms into step 5) in other swaps: the others keep their committed plans for good
+    (they wait for agent 0's commits in vain), and agent 0, asked again and again for its commits, plans clear of
+    those plans over the whole horizon. Before that rule (efc5450) its plans relied on the others' parts of plans it
+    solved with them, which they never received: 0.053 m (swap of 4, seed 3), 0.154 m (seed 7), 0.169 m (swap of 8,
+    seed 1); in 8 of 10 swaps of 4 (docs/results.md §30-31)."""
+    s = _cut(monkeypatch, 60, seed, family, n)
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+    assert s["deadline_misses"] > 0
+
+
+def test_a_late_commit_of_a_vehicle_whose_command_came_too_late_is_waited_for():
+    """Crossing of 8, Ethernet 20 ms with 10 % loss, seed 2: in step 16 vehicles 3 and 6 decide late (a lost commit asked
+    for again), their commands miss the step, and their commits come after the state list of step 17. The agents
+    without those commits used to plan a cluster of all eight while 3 and 6 took turns (their commits say that their
+    cluster did not agree): 0.074 m (efc5450). Now every agent waits for them (``CommittedAgent._unsettled``)."""
+    s = _timed("crossing", 8, 30, "network.eth.loss=0.1", "network.eth.delay_ms=20", "network.eth.jitter_ms=4",
+               "network.wifi.delay_ms=10", seed=2)
+    assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
+    assert s["reached_formation"] and s["network"]["messages_dropped"]["eth"] > 0
 
 
 def test_delays_longer_than_the_period_cost_no_safety():
@@ -731,12 +768,13 @@ def test_a_follower_close_behind_a_dying_vehicle_keeps_its_distance_unless_the_d
     assert (h.min_distance >= d_safe - 0.01) == (not brake_at_once), h.min_distance
 
 
-@pytest.mark.parametrize("timeout_s, safe", [(None, True), (1.0, False)])
-def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_its_distance(timeout_s, safe):
+@pytest.mark.parametrize("timeout_s, min_m", [(None, 0.265), (1.0, 0.255)])
+def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_its_distance(timeout_s, min_m):
     """Vehicle 1's commands stop arriving (its WiFi) while a follower is close behind. With the default timeout (the
-    plans' length) it drives its last plan to its end, at rest, and the follower keeps d_safe; braking after 1 s
-    (the old default, now refused by the config loader for this variant) leaves that plan and the follower comes
-    within the footprint."""
+    plans' length) it drives its last plan to its end, at rest, and the follower keeps d_safe with room to spare (0.271 m).
+    Braking after 1 s (the old default, now refused by the config loader for this variant) leaves that plan: the
+    follower came within the footprint (efc5450); since a broken pair re-plans as soon as its break is near
+    (``CommittedAgent._urgent``) the follower keeps d_safe here too, with less to spare (0.262 m)."""
     cfg = IDEAL
     if timeout_s is not None:
         from dataclasses import replace
@@ -750,7 +788,7 @@ def test_a_vehicle_whose_commands_stop_keeps_to_its_plan_and_a_follower_keeps_it
     for k in range(25):
         h.step(k)
     assert h.core.plant.states[1, SPEED] == 0.0
-    assert (h.min_distance >= d_safe - 0.01) == safe, h.min_distance
+    assert h.min_distance >= min_m, h.min_distance
 
 
 @pytest.mark.parametrize("anchor_m", [0.02, 0.0])
