@@ -618,7 +618,7 @@ class CommittedAgent(SingleVehicleAgent):
         """Committed plans (missing and void ones), the conflict graph, my cluster and whom it waits for."""
         s = self.s
         tol = self.cfg.controller.plan_tolerance_m
-        s.committed, missing, void = {}, [], []
+        s.committed, missing, void, unsettled = {}, [], [], []
         for q in (self.id, *s.in_range):
             c = s.command_step(q)
             if not s.controlled[q] and (c < 0 or c not in self._plans.get(q, {})):
@@ -632,9 +632,11 @@ class CommittedAgent(SingleVehicleAgent):
                 s.committed[q] = braking_plan(s.states[q], self.model, self.n_p, self.dt_s)
                 continue
             prev = self._plans.get(q, {}).get(c)
-            if prev is None or self._unsettled(q):
+            if prev is None:
                 missing.append(q)
                 continue
+            if self._unsettled(q):
+                unsettled.append(q)
             plan = shifted_committed(prev, s.step - c)  # the plan of the command it follows, shifted to now
             if np.hypot(*(plan[0, :2] - s.states[q, :2])) > tol:
                 void.append(q)  # the vehicle is not where its plan says: that plan is void
@@ -652,11 +654,18 @@ class CommittedAgent(SingleVehicleAgent):
         # against everyone's committed plans; nobody waits for anybody
         component = sorted(_grow({self.id}, [self.id], s.conflicts, set(planners), len(planners))) \
             if self.id in planners else []
+        s.missing += tuple(q for q in unsettled if q in component)  # their commits decide the component's mode
         s.turns_until = max((self._turns.get(q, {}).get(s.step - 1, NO_COMMIT).turns_until for q in component), default=-1)
         if any(self._not_taken(q) for q in component):
             # a vehicle is not on the plan it committed (its command came late or was lost): its cluster did
             # not agree, whatever the messages said; the state list shows it to everyone alike
             s.turns_until = max(s.turns_until, s.step - 1 + self.cfg.controller.committed_turns_steps)
+        self._take_turns(component)
+
+    def _take_turns(self, component: list[int]) -> None:
+        """Taking turns (my component's commits report a ``turns_until`` at or after this step): a broken pair's
+        group or my colour class re-plans in this step, each vehicle alone (or the group together)."""
+        s = self.s
         if s.turns_until >= s.step and len(component) > 1:
             s.cluster, s.higher, s.alike = (self.id,), (), False
             broken = self._broken(component)
@@ -738,9 +747,9 @@ class CommittedAgent(SingleVehicleAgent):
     def _unsettled(self, q: int) -> bool:
         """Vehicle q (not mine) follows an older command than the previous step's, and its commit of the previous step
         has not come, nor word that it made none: that commit says whether its cluster agreed (:meth:`_not_taken`,
-        whether the component takes turns), so it is waited for, and asked for, as a missing one: every agent decides
-        on the same data. (Not waited for, a late one split a component: the agents without it planned a cluster with
-        that vehicle as a member, which took turns.)"""
+        whether the component takes turns), so where q is in my conflict component it is waited for, and asked for, as
+        a missing one: every agent of the component decides on the same data. (Not waited for, a late one split a
+        component: the agents without it planned a cluster with that vehicle as a member, which took turns.)"""
         s = self.s
         return q != self.id and bool(s.controlled[q]) and s.command_step(q) < s.step - 1 \
             and s.step - 1 not in self._plans.get(q, {}) and (q, s.step - 1) not in self._no_commit

@@ -582,7 +582,8 @@ def test_a_late_commit_of_a_vehicle_whose_command_came_too_late_is_waited_for():
     """Crossing of 8, Ethernet 20 ms with 10 % loss, seed 2: in step 16 vehicles 3 and 6 decide late (a lost commit asked
     for again), their commands miss the step, and their commits come after the state list of step 17. The agents
     without those commits used to plan a cluster of all eight while 3 and 6 took turns (their commits say that their
-    cluster did not agree): 0.074 m (efc5450). Now every agent waits for them (``CommittedAgent._unsettled``)."""
+    cluster did not agree): 0.074 m (efc5450). Now every agent of their conflict component waits for them
+    (``CommittedAgent._unsettled``)."""
     s = _timed("crossing", 8, 30, "network.eth.loss=0.1", "network.eth.delay_ms=20", "network.eth.jitter_ms=4",
                "network.wifi.delay_ms=10", seed=2)
     assert s["collisions"] == 0 and s["min_distance_m"] >= CFG.controller.safety_distance_m - 0.01
