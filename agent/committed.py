@@ -420,10 +420,9 @@ class CommittedAgent(SingleVehicleAgent):
             self.receive(msg)
         self._early = {k: v for k, v in self._early.items() if k > self.s.step}
         self.s.compute_ns += self.solvers.work_clock_ns() - t0
-        asks, self._unanswered = self._unanswered, []
-        answers = [m for ask in asks if ask.step < self.s.step for m in self._resend(ask)]
-        self._unanswered = [ask for ask in asks if ask.step >= self.s.step]
-        return answers + self._requests() + self.advance()
+        due = [ask for ask in self._unanswered if ask.step < self.s.step]  # requests for a step of mine now over
+        self._unanswered = [ask for ask in self._unanswered if ask.step >= self.s.step]
+        return [m for ask in due for m in self._resend(ask)] + self._requests() + self.advance()
 
     def receive(self, msg: PlanMessage) -> list[PlanMessage]:
         """Keep a commit (or one sent again) or the leader's plans (any order); messages of later steps wait for
@@ -560,15 +559,12 @@ class CommittedAgent(SingleVehicleAgent):
             self._unanswered = [m for m in self._unanswered if (m.sender, m.step) != asked] + [msg]
             return []
         self._resent = {a for a in self._resent if a[1] > msg.step - self.n_p} | {asked}
-        if plan is None:  # a step of mine that is over and that I made no commit of (its state list did not come)
-            none = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
-                               vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
-                               plans=np.zeros((0, self.n_p + 1, 5)), final=True)
-            return [none] * self.cfg.controller.committed_resend_copies
-        info = self._turns[self.id][msg.step]
+        # a step of mine that is over and that I made no commit of (its state list did not come): no plan
+        plans = np.zeros((0, self.n_p + 1, 5)) if plan is None else plan[None].copy()
+        info = NO_COMMIT if plan is None else self._turns[self.id][msg.step]
         answer = PlanMessage(sender=self.id, step=msg.step, outer=0, round=0, phase=PHASE_RESENT,
                              vehicle_ids=np.array(sorted((self.id, msg.sender)), dtype=np.int64),
-                             plans=plan[None].copy(), final=True, turns_until=info.turns_until,
+                             plans=plans, final=True, turns_until=info.turns_until,
                              refs_digest=info.refs_digest, alike_ready=info.alike_ready)
         return [answer] * self.cfg.controller.committed_resend_copies
 
@@ -736,13 +732,17 @@ class CommittedAgent(SingleVehicleAgent):
         pairs = [(a, b) for i, a in enumerate(known) for b in known[i + 1:] if b in s.conflicts.get(a, ())]
         if not pairs:
             return []
-        a = np.array([s.committed[x][:, :2] for x, _ in pairs])
-        b = np.array([s.committed[y][:, :2] for _, y in pairs])
+        a, b = self._pair_plans(pairs)
         d = self.cfg.controller.safety_distance_m - SAFETY_SLACK_M
         # apart now and over the period under way, closer later: a pair that already stands closer is not a break
         broken = (min_distances_between_samples(a[:, :3], b[:, :3]) >= d) & \
             (min_distances_between_samples(a[:, 2:], b[:, 2:]) < d)
         return [pair for pair, c in zip(pairs, broken) if c]
+
+    def _pair_plans(self, pairs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """The committed plans' positions (P, T+1, 2) of the first and of the second vehicle of each pair."""
+        s = self.s
+        return np.array([s.committed[x][:, :2] for x, _ in pairs]), np.array([s.committed[y][:, :2] for _, y in pairs])
 
     def _unsettled(self, q: int) -> bool:
         """Vehicle q (not mine) follows an older command than the previous step's, and its commit of the previous step
@@ -761,9 +761,8 @@ class CommittedAgent(SingleVehicleAgent):
         theirs does once the break is inside. Such a pair re-plans now, not only in the broken pairs' turn (every
         other step): left for the next one, its joint plans failed the check in every step after, and the vehicles
         came 0.105 m close (crossing of 8, 20 % loss on both links, seed 4; docs/results.md §31)."""
-        s, d = self.s, self.cfg.controller.safety_distance_m - SAFETY_SLACK_M
-        a = np.array([s.committed[x][:, :2] for x, _ in broken])
-        b = np.array([s.committed[y][:, :2] for _, y in broken])
+        d = self.cfg.controller.safety_distance_m - SAFETY_SLACK_M
+        a, b = self._pair_plans(broken)
         soon = self.cfg.controller.committed_robust_steps + 3
         return bool((np.hypot(*(a[:, :soon] - b[:, :soon]).transpose(2, 0, 1)) < d).any())
 
@@ -890,15 +889,13 @@ class CommittedAgent(SingleVehicleAgent):
         every other member's plan of the cluster and committed plan the other way round, and hold if that fails too:
         the members that heard me follow their plans of the cluster, which my plan then keeps clear of."""
         s = self.s
-        me = members.index(self.id)
-        unheard = [a for a, q in enumerate(members) if q in self._unheard_by() and q in s.committed and a != me]
+        me, asked = members.index(self.id), self._unheard_by()
+        unheard = [a for a, q in enumerate(members) if q in asked and q in s.committed and a != me]
         if not unheard or self._keep_apart(np.repeat(plans[me:me + 1], len(unheard), 0),
                                            np.array([s.committed[members[a]] for a in unheard])):
             return plans[me], held
         k = self.cfg.controller.committed_robust_steps + 1
-        others = [(q, c) for q, c in s.committed.items() if q not in members]
-        others += [(q, np.asarray(s.inbox[q].plans[0], dtype=float)) for q in s.higher]
-        others += [(q, s.committed[q][:k]) for q in s.higher]
+        others = [(q, p) for q, p in self._constraints() if q not in members]  # outside the cluster, as for it
         for a, q in enumerate(members):
             if a != me:
                 committed = s.committed.get(q, plans[a])  # a member I know no committed plan of: it follows the cluster's
