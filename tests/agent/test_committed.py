@@ -455,6 +455,7 @@ def test_a_broken_pair_is_urgent_once_its_break_would_enter_the_window_in_the_ne
     d_safe first at ``break_sample``. Urgent (re-planned in this step, not only in the broken pairs' turn) where that is
     within committed_robust_steps + 2 samples (4 + 2 = 6; in the next step it would be at sample 5, one past the window
     of samples 0..4 that every new plan of the pair keeps d_safe over against the other's committed plan)."""
+    assert CFG.controller.committed_robust_steps == 4  # the docstring's numbers
     a0, _, _, _ = _after_step_zero(True)
     t = CFG.controller.horizon_steps + 1
     d_safe = CFG.controller.safety_distance_m
@@ -464,7 +465,6 @@ def test_a_broken_pair_is_urgent_once_its_break_would_enter_the_window_in_the_ne
     driving[:, 0] = d_safe - 0.01 + 0.2 * np.maximum(break_sample - np.arange(t), 0)
     a0.s.committed = {0: standing, 1: driving}
     assert a0._urgent([(0, 1)]) == urgent
-    assert CFG.controller.committed_robust_steps == 4
 
 
 def test_a_lost_commit_of_the_previous_step_is_asked_for_again_and_its_answer_used_as_the_commit():
