@@ -960,22 +960,16 @@ class CommittedAgent(SingleVehicleAgent):
         """The tube OCP's front distances (``front_distances_m``, (M, M - 1 + K)): at the end of its plan, each
         member's front point, ``controller.committed_front_clearance_m`` ahead, keeps the safety distance (or what its
         committed plan leaves of it, so that it stays feasible) from each vehicle that stands (its committed plan, or
-        its plan in the slot, at rest; or it waits where it stands and that plan ends at rest), where that plan has it:
-        one that stops with its nose against a standing vehicle leaves one of them nowhere to go forward. None for a
-        member that arrives (closer to its goal than ``controller.committed_arrival_m``: it stops there for good), nor
-        from a plan cut to the window."""
+        its plan in the slot, at rest), where that plan has it: one that stops with its nose against a standing
+        vehicle leaves one of them nowhere to go forward. None for a member that arrives (closer to its goal than
+        ``controller.committed_arrival_m``: it stops there for good), nor from a plan cut to the window."""
         cc = self.cfg.controller
         m = len(members)
         ends = mine[:, -1]
         tips = ends[:, :2] + ocp.front_m * np.column_stack([np.cos(ends[:, YAW]), np.sin(ends[:, YAW])])
-        # every other vehicle's end (the members, then the slots) and whether it stands (a cut plan ends far away):
-        # its plan at rest throughout, or it waits where it stands (FleetReferences.waits_in_place) and its plan ends
-        # at rest (a vehicle that stops with its nose against a waiting one blocks it: formation of 16, seed 4)
+        # every other vehicle's end (the members, then the slots) and whether it stands (a cut plan ends far away)
         there = np.array([*ends[:, :2], *(p[-1, :2] for _, p in slots)]).reshape(-1, 2)
         still = np.array([*stands(mine), *(len(p) == mine.shape[1] and bool(stands(p)) for _, p in slots)])
-        waits = [(a, p) for a, (q, p) in enumerate([*zip(members, mine), *slots]) if self.refs.waits_in_place(q)]
-        for a, p in waits:
-            still[a] |= len(p) == mine.shape[1] and abs(p[-1, SPEED]) < PARKED_SPEED_MPS
         need = np.minimum(cc.safety_distance_m, np.hypot(*(tips[:, None] - there[None]).transpose(2, 0, 1)))
         need = np.where(still[None] & (self._left_m(members) >= cc.committed_arrival_m)[:, None], need, 0.0)
         rows, columns = _others(m, len(slots))

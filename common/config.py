@@ -150,9 +150,8 @@ class ControllerConfig:
                                           "again is not a new decision)", lo=0.0, hi=1.0)
     committed_front_clearance_m: float = _f(0.15, "m", "committed: where a plan ends (at rest), the point this far ahead of "
                                             "each vehicle that is not arriving keeps the safety distance from where each standing "
-                                            "vehicle stands, or one that waits where it stands (or what its committed plan "
-                                            "leaves of it): a forward-only vehicle that stops with its nose against another "
-                                            "cannot drive on; 0: off", lo=0.0, hi=1.0)
+                                            "vehicle stands (or what its committed plan leaves of it): a forward-only vehicle "
+                                            "that stops with its nose against another cannot drive on; 0: off", lo=0.0, hi=1.0)
     plan_anchor_m: float = _f(0.02, "m", "committed: a standing vehicle (its committed plan at rest) within this of where "
                               "that plan has it plans on from there, not from its measured pose (re-planned from the "
                               "measured pose, a standing forward-only vehicle creeps forward with the positioning "

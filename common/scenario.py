@@ -28,7 +28,6 @@ from common.errors import ConfigError
 from common.geometry import closer_than
 
 Pose = tuple[float, float, float]
-WAIT_IN_PLACE_M = 0.05  # a vehicle whose waiting reference stops within this of its progress waits where it stands
 
 
 class ReferencePath:
@@ -470,11 +469,6 @@ class FleetReferences:
             stop = float(ahead[clear[-1] + 1, 3]) if len(clear) and clear[-1] + 1 < len(ahead) else s_j
             self.waits_for[j] = tuple(sorted(qs))
             self.stop_s[j] = max(s_j, stop - back_m)
-
-    def waits_in_place(self, q: int, within_m: float = WAIT_IN_PLACE_M) -> bool:
-        """Vehicle q waits for others (:meth:`_yield`) where it stands: its reference stops within ``within_m`` of its
-        progress, so it stays there until they have passed."""
-        return q in self.waits_for and self.stop_s[q] <= (self.trackers[q].s or 0.0) + within_m
 
     def _last_near(self, j: int, q: int, clearance_m: float, from_j: int, from_q: int) -> np.ndarray:
         """(K_j - from_j,) int: for each point i >= from_j of j's path, the last point k = from_q (mod 4), k >= from_q,

@@ -215,38 +215,6 @@ def test_vehicles_are_in_each_others_way_where_each_lies_ahead_of_the_other_and_
     assert ahead_of_each_other(knot[:1], within) == ()
 
 
-def test_a_nose_keeps_clear_of_a_vehicle_that_waits_where_it_stands_as_of_one_that_stands():
-    """Vehicle 0's plan ends with its front point 0.187 m from where vehicle 1's plan (a member's) and vehicle 2's (a
-    slot's) end, each after creeping 4 cm: counted where the vehicle waits where it stands (formation of 16, seed 4:
-    one drove its nose against a waiting one, and both stood for good), not where it waits farther on or does not
-    wait, nor where its plan does not end at rest; a plan at rest throughout counts in any case."""
-    from types import SimpleNamespace
-
-    agent = CommittedAgent(0, formation(4, 1, CFG).paths(CFG), CFG, None)
-    ocp = SimpleNamespace(front_m=CFG.controller.committed_front_clearance_m, k_obs=1)
-    t = np.arange(16)
-    drives = np.zeros((16, 5))
-    drives[:, 0], drives[:, SPEED] = np.minimum(0.04 * t, 0.6), np.where(t < 15, 0.2, 0.0)  # ends at (0.6, 0), east
-    creeps = np.zeros((16, 5))
-    creeps[:, 0], creeps[:, 1], creeps[:, SPEED] = 0.89 + np.minimum(0.01 * t, 0.04), 0.05, np.where(t < 4, 0.05, 0.0)
-    rolls_on = creeps.copy()
-    rolls_on[-1, SPEED] = 0.05
-    stands = np.repeat(creeps[-1:], 16, axis=0)
-    tip = float(np.hypot(0.6 + ocp.front_m - 0.93, 0.05))  # 0.187 m
-
-    def front(plan, waits_for, stop_s):
-        agent.refs.waits_for, agent.refs.stop_s = waits_for, stop_s
-        return agent._front_distances([0, 1], np.array([drives, plan]), [(2, plan)], ocp)
-
-    waiting = ({1: (3,), 2: (3,)}, {1: 0.0, 2: 0.04})
-    assert front(creeps, *waiting)[0] == pytest.approx([tip, tip])
-    assert np.all(front(creeps, {}, {}) == 0.0)  # nobody waits
-    assert np.all(front(creeps, waiting[0], {1: 0.5, 2: 0.5}) == 0.0)  # they wait farther on
-    assert np.all(front(rolls_on, *waiting) == 0.0)  # their plans do not end at rest
-    assert front(stands, {}, {})[0] == pytest.approx([tip, tip])  # they stand
-    assert front(creeps, *waiting)[1, 0] == 0.0  # vehicle 1's nose: vehicle 0 neither stands nor waits
-
-
 def test_the_sideways_starts_shift_every_committed_plan_sideways_where_small_clusters_brake_head_on():
     cfg = build_config({}, ["controller.committed_side_starts_max=3"])
     sc = formation(4, 1, cfg)
